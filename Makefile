@@ -1,0 +1,51 @@
+# drivelab: `make up` starts the server with one simulated car; `make test` runs lint, types and tests.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+# torch: this pin takes the CPU wheel where one lies on disk (pip's find-links); override for other machines,
+# e.g. `make up TORCH_SPEC="torch"` or with your own index options in PIP_EXTRA_INDEX_URL.
+TORCH_SPEC ?= torch==2.13.0
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: up server car test lint typecheck unit bench-quick clean chromium
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
+
+# Install torch only where none is present, so a user's own torch build is kept.
+$(VENV)/.torch: $(BIN)/python
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
+	touch $@
+
+$(VENV)/.installed: pyproject.toml $(VENV)/.torch
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+up: $(VENV)/.installed
+	$(BIN)/drivelab up --host $(HOST) --port $(PORT)
+
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else echo "chromium missing: run 'sudo apt-get install -y chromium' (browser tests need it)"; exit 1; fi; }
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(VENV)/.installed
+	$(BIN)/mypy
+
+# pytest exits 5 when it collects nothing: that must fail, so it is not mapped to success.
+unit: $(VENV)/.installed chromium
+	$(BIN)/python -m pytest -q
+
+test: lint typecheck unit
+
+bench-quick: $(VENV)/.installed
+	for b in benchmarks/*.py; do $(BIN)/python $$b --quick || exit 1; done
+
+clean:
+	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache
