@@ -16,7 +16,7 @@ def _finite(x: float, default: float = 0.0) -> float:
 
 @dataclass(frozen=True)
 class Command:
-    """Steering and throttle in [-1, 1]; steering > 0 turns left (counter-clockwise), throttle < 0 brakes/reverses."""
+    """Steering and throttle in [-1, 1]; steering > 0 turns left, throttle < 0 brakes or reverses."""
 
     steering: float = 0.0
     throttle: float = 0.0
