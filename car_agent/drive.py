@@ -171,10 +171,12 @@ class DriveLoop:
         consecutive_read_errors = 0
         try:
             while not (stop is not None and stop.is_set()):
-                capture_allowed = max_frames is None or stats.frames < max_frames
-                if until is not None and self.clock.now() >= until:
-                    break
+                capture_allowed = (max_frames is None or stats.frames < max_frames) and (
+                    until is None or next_capture < until
+                )
                 if self._pending and (not capture_allowed or self._pending[0].due <= next_capture):
+                    if until is not None and self._pending[0].due > until:
+                        break
                     pending = self._pending.popleft()
                     self.clock.sleep_until(pending.due)
                     self._apply(pending)
