@@ -1,0 +1,64 @@
+"""Browser test fixtures: one headless Debian chromium per session, a fresh context per test."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from tests.browser.browser_fixtures import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    PageErrors,
+    StaticServer,
+    start_static_server,
+    watch_page,
+)
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Iterator[Any]:
+    """Debian's chromium driven by Playwright (headless)."""
+    if not CHROMIUM.exists():
+        pytest.fail(f"{CHROMIUM} is missing: install it: `apt-get install -y chromium`")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=list(CHROMIUM_ARGS)
+        )
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@pytest.fixture
+def page_errors() -> PageErrors:
+    """What the test's page reported: uncaught exceptions (which fail the test) and console errors."""
+    return PageErrors()
+
+
+@pytest.fixture
+def page(chromium: Any, page_errors: PageErrors) -> Iterator[Any]:
+    """A fresh page (own storage) whose uncaught exceptions fail the test."""
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    context.set_default_timeout(10_000)
+    page = context.new_page()
+    watch_page(page, page_errors)
+    try:
+        yield page
+    finally:
+        context.close()
+    assert not page_errors.uncaught, f"uncaught exceptions in the page: {page_errors.uncaught}"
+
+
+@pytest.fixture(scope="module")
+def static_web() -> Iterator[StaticServer]:
+    """web/ on a plain static server: for the JS modules' own tests (no drivelab server needed)."""
+    server = start_static_server()
+    try:
+        yield server
+    finally:
+        server.close()

@@ -1,0 +1,176 @@
+"""The dashboard's JS modules in chromium: frame decoding, token handling, keyboard and gamepad mapping."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from tests.browser.browser_fixtures import StaticServer
+
+pytestmark = pytest.mark.browser
+
+
+@pytest.fixture
+def modules(page: Any, static_web: StaticServer) -> Any:
+    """A page on the dashboard's origin where `import('/js/...')` works (the page itself is a listing)."""
+    page.goto(f"{static_web.url}/js/")
+    return page
+
+
+FRAME_JS = """
+async ({header, jpeg, lengthOverride}) => {
+  const { decodeFrameMessage } = await import('/js/protocol.js');
+  const head = new TextEncoder().encode(header);
+  const buf = new ArrayBuffer(4 + head.length + jpeg.length);
+  new DataView(buf).setUint32(0, lengthOverride ?? head.length, false);
+  new Uint8Array(buf, 4).set(head);
+  new Uint8Array(buf, 4 + head.length).set(jpeg);
+  try {
+    const { header: h, jpeg: j } = decodeFrameMessage(buf);
+    return { ok: true, header: h, jpeg: Array.from(j) };
+  } catch (err) {
+    return { ok: false, name: err.name, message: err.message };
+  }
+}
+"""
+
+
+def test_frame_message_splits_header_and_jpeg(modules: Any) -> None:
+    header = '{"type":"frame","car_id":"sim-1","seq":41,"steering":0.25}'
+    out = modules.evaluate(FRAME_JS, {"header": header, "jpeg": [255, 216, 255, 217], "lengthOverride": None})
+    assert out == {
+        "ok": True,
+        "header": {"type": "frame", "car_id": "sim-1", "seq": 41, "steering": 0.25},
+        "jpeg": [255, 216, 255, 217],
+    }
+
+
+@pytest.mark.parametrize(
+    ("header", "length", "message"),
+    [
+        ('{"type":"frame","car_id":"c","seq":1}', 10_000, "bad frame header length"),
+        ('{"type":"frame","car_id":"c","seq":1}', 0, "bad frame header length"),
+        ("not json", None, "not UTF-8 JSON"),
+        ('{"type":"telemetry","car_id":"c","seq":1}', None, 'lacks type "frame"'),
+        ('{"type":"frame","car_id":"c","seq":1.5}', None, "integer seq"),
+        ('{"type":"frame","seq":3}', None, "lacks car_id"),
+    ],
+)
+def test_malformed_frame_messages_raise_protocol_error(
+    modules: Any, header: str, length: int | None, message: str
+) -> None:
+    out = modules.evaluate(FRAME_JS, {"header": header, "jpeg": [1, 2], "lengthOverride": length})
+    assert out["ok"] is False
+    assert out["name"] == "ProtocolError"
+    assert message in out["message"]
+
+
+def test_text_messages_are_validated(modules: Any) -> None:
+    out = modules.evaluate(
+        """async () => {
+          const { decodeTextMessage } = await import('/js/protocol.js');
+          const attempt = (text) => {
+            try { return decodeTextMessage(text).type; } catch (e) { return e.name; }
+          };
+          return [attempt('{"type":"cars","cars":[]}'), attempt('{"type":"cars"}'), attempt('[1]'),
+                  attempt('{"type":"telemetry"}'), attempt('{"type":"future_thing"}'), attempt('{')];
+        }"""
+    )
+    assert out == ["cars", "ProtocolError", "ProtocolError", "ProtocolError", "future_thing", "ProtocolError"]
+
+
+def test_token_is_taken_out_of_the_fragment(modules: Any) -> None:
+    out = modules.evaluate(
+        """async () => {
+          const { splitTokenFromHash } = await import('/js/auth.js');
+          return ['#token=abc', '#token=abc&view=2', '#view=2', '', '#token='].map(splitTokenFromHash);
+        }"""
+    )
+    assert out == [
+        {"token": "abc", "rest": ""},
+        {"token": "abc", "rest": "#view=2"},
+        {"token": None, "rest": "#view=2"},
+        {"token": None, "rest": ""},
+        {"token": None, "rest": ""},
+    ]
+
+
+def test_keyboard_steers_left_positive_and_ramps(modules: Any) -> None:
+    out = modules.evaluate(
+        """async () => {
+          const { keyboardCommand } = await import('/js/input.js');
+          const seq = [];
+          let steering = 0;
+          for (let i = 0; i < 6; i++) {
+            const c = keyboardCommand(new Set(['ArrowLeft', 'KeyW']), steering, 0.05, 0.4);
+            steering = c.steering;
+            seq.push(c);
+          }
+          return {
+            left: seq.map((c) => c.steering), throttle: seq[0].throttle,
+            right: keyboardCommand(new Set(['KeyD']), 0, 0.05, 0.4),
+            released: keyboardCommand(new Set(), 1, 0.05, 0.4),
+            brake: keyboardCommand(new Set(['ArrowDown']), 0, 0.05, 0.4),
+            both: keyboardCommand(new Set(['ArrowLeft', 'ArrowRight']), 0.5, 0.05, 0.4),
+          };
+        }"""
+    )
+    assert out["left"] == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0, 1.0])
+    assert out["throttle"] == pytest.approx(0.4)
+    assert out["right"] == pytest.approx({"steering": -0.2, "throttle": 0.0})
+    assert out["released"] == {"steering": 0, "throttle": 0}
+    assert out["brake"]["throttle"] == pytest.approx(-0.4)
+    assert out["both"]["steering"] == 0
+
+
+def test_gamepad_mapping_deadzone_triggers_and_estop(modules: Any) -> None:
+    out = modules.evaluate(
+        """async () => {
+          const m = await import('/js/input.js');
+          // A standard-mapping pad as the Gamepad API reports it: 4 axes, 17 buttons.
+          const pad = (axes, values, pressed = []) => ({
+            axes,
+            buttons: Array.from({ length: 17 }, (_, i) => ({
+              value: values[i] ?? 0, pressed: pressed.includes(i),
+            })),
+          });
+          return {
+            rest: m.gamepadCommand(pad([0.05, 0, 0, -0.03], {}), 0.5),
+            stickRight: m.gamepadCommand(pad([1, 0, 0, 0], {}), 0.5),
+            halfLeft: m.gamepadCommand(pad([-0.54, 0, 0, 0], {}), 0.5),
+            trigger: m.gamepadCommand(pad([0, 0, 0, 0], { 7: 1 }), 0.5),
+            brake: m.gamepadCommand(pad([0, 0, 0, 0], { 6: 1 }), 0.5),
+            stickOverridesTrigger: m.gamepadCommand(pad([0, 0, 0, -1], { 7: 1 }), 0.25),
+            estop: m.gamepadEstopPressed(pad([0, 0, 0, 0], {}, [1])),
+            noEstop: m.gamepadEstopPressed(pad([0, 0, 0, 0], {}, [0])),
+          };
+        }"""
+    )
+    assert out["rest"] is None
+    assert out["stickRight"] == pytest.approx({"steering": -1.0, "throttle": 0.0})
+    assert out["halfLeft"]["steering"] == pytest.approx(0.5)
+    assert out["trigger"] == pytest.approx({"steering": 0.0, "throttle": 0.5})
+    assert out["brake"]["throttle"] == pytest.approx(-0.5)
+    assert out["stickOverridesTrigger"]["throttle"] == pytest.approx(0.25)
+    assert out["estop"] is True and out["noEstop"] is False
+
+
+def test_page_without_a_token_asks_for_one(page: Any, static_web: StaticServer) -> None:
+    from playwright.sync_api import expect
+
+    page.goto(f"{static_web.url}/index.html")
+    dialog = page.get_by_role("dialog", name="Operator token")
+    expect(dialog).to_be_visible()
+    expect(page.get_by_test_id("token-input")).to_be_focused()
+
+
+def test_fragment_token_is_stored_and_stripped(page: Any, static_web: StaticServer) -> None:
+    from playwright.sync_api import expect
+
+    page.goto(f"{static_web.url}/index.html#token=secret-from-make-up")
+    expect(page).to_have_url(f"{static_web.url}/index.html")
+    assert page.evaluate("localStorage.getItem('drivelab.operatorToken')") == "secret-from-make-up"
+    expect(page.get_by_role("dialog", name="Operator token")).to_be_hidden()
+    # The static server has no websocket endpoint: the dashboard says so instead of failing silently.
+    expect(page.get_by_test_id("ws-state")).to_have_attribute("data-state", "closed")

@@ -1,0 +1,239 @@
+// One card per car: live camera, telemetry bars and chart, operator controls, e-stop.
+
+import { RollingChart } from "./chart.js";
+
+const fmt = (v, digits = 2) => (typeof v === "number" && Number.isFinite(v) ? v.toFixed(digits) : "–");
+
+/** Set a centred bar (value in [-1, 1]) as a fill from the middle. */
+function setBar(bar, value) {
+  const fill = bar.firstElementChild;
+  if (typeof value !== "number" || !Number.isFinite(value)) {
+    fill.style.width = "0";
+    return;
+  }
+  const v = Math.max(-1, Math.min(1, value));
+  fill.style.width = `${Math.abs(v) * 50}%`;
+  fill.style.left = v >= 0 ? "50%" : `${50 - Math.abs(v) * 50}%`;
+  bar.classList.toggle("bar-negative", v < 0);
+}
+
+/**
+ * actions: command(carId, body) -> Promise, estop(carId) -> Promise, toggleRecording(carId, recording) -> Promise,
+ * selectDriveTarget(carId). Each promise rejects with an Error whose message the card shows.
+ */
+export class CarCard {
+  constructor(template, carId, actions) {
+    this.carId = carId;
+    this.actions = actions;
+    this.root = template.content.firstElementChild.cloneNode(true);
+    this.root.dataset.carId = carId;
+    this.el = {};
+    for (const node of this.root.querySelectorAll("[data-role]")) this.el[node.dataset.role] = node;
+    this.el["car-id"].textContent = carId;
+    this.root.setAttribute("aria-label", `Car ${carId}`);
+    this.el.estop.setAttribute("aria-label", `Emergency stop ${carId}`);
+    this.el.mode.setAttribute("aria-label", `Mode of ${carId}`);
+    this.chart = new RollingChart(this.el.chart);
+    this.car = null;
+    this.busy = new Set(); // controls with a command in flight: not overwritten by server state
+    this.lastChartSeq = -1;
+    this.imageUrl = null;
+    this.imageLoading = false;
+    this.pendingJpeg = null;
+    this.framesShown = 0;
+    this.wire();
+  }
+
+  wire() {
+    const { el } = this;
+    el.mode.addEventListener("change", () =>
+      this.send("mode", { kind: "set_mode", mode: el.mode.value }, `mode ${el.mode.value}`),
+    );
+    el.throttle.addEventListener("input", () => {
+      el["throttle-value"].textContent = fmt(Number(el.throttle.value));
+    });
+    el.throttle.addEventListener("change", () =>
+      this.send("throttle", { kind: "set_throttle", throttle: Number(el.throttle.value) }, "throttle"),
+    );
+    el.delay.addEventListener("change", () => {
+      const ms = Number(el.delay.value);
+      if (!Number.isFinite(ms) || ms < 0 || ms > Number(el.delay.max)) {
+        this.setStatus(`delay must be 0–${el.delay.max} ms`, "error");
+        this.syncControls();
+        return;
+      }
+      this.send("delay", { kind: "set_delay", artificial_delay_ms: ms }, `delay ${ms} ms`);
+    });
+    el.trim.addEventListener("change", () => {
+      const trim = Number(el.trim.value);
+      if (!Number.isFinite(trim) || Math.abs(trim) > Number(el.trim.max)) {
+        this.setStatus(`trim must be within ±${el.trim.max}`, "error");
+        this.syncControls();
+        return;
+      }
+      this.send("trim", { kind: "set_trim", steering_trim: trim }, `trim ${trim}`);
+    });
+    el.arm.addEventListener("click", () => this.send("arm", { kind: "arm" }, "re-arm"));
+    el.reset.addEventListener("click", () => this.send("reset", { kind: "reset" }, "reset"));
+    el.estop.addEventListener("click", () => this.actions.estop(this.carId));
+    el.record.addEventListener("click", () => this.toggleRecording());
+    el["drive-target"].addEventListener("change", () => this.actions.selectDriveTarget(this.carId));
+    el.camera.addEventListener("load", () => this.imageSettled());
+    el.camera.addEventListener("error", () => this.imageSettled());
+  }
+
+  /** Run one command for a control; the control is left alone by server updates until it settles. */
+  async send(control, body, what) {
+    this.busy.add(control);
+    this.setStatus(`${what}…`, "pending");
+    try {
+      await this.actions.command(this.carId, body);
+      this.setStatus(`${what}: acked`, "ok");
+    } catch (err) {
+      this.setStatus(`${what} failed: ${err.message}`, "error");
+    } finally {
+      this.busy.delete(control);
+      this.syncControls();
+    }
+  }
+
+  async toggleRecording() {
+    const recording = this.car ? this.car.recording : null;
+    this.busy.add("record");
+    this.el.record.disabled = true;
+    const what = recording ? "stop recording" : "start recording";
+    this.setStatus(`${what}…`, "pending");
+    try {
+      const session = await this.actions.toggleRecording(this.carId, recording);
+      if (this.car) {
+        // Reflect at once; the next `cars` message from the server confirms it.
+        this.car = { ...this.car, recording: recording ? null : { session_id: session.session_id, frames: 0 } };
+      }
+      this.setStatus(recording ? `recording stopped (${recording.session_id})` : `recording ${session.session_id}`, "ok");
+    } catch (err) {
+      this.setStatus(`${what} failed: ${err.message}`, "error");
+    } finally {
+      this.busy.delete("record");
+      this.el.record.disabled = false;
+      this.syncControls();
+    }
+  }
+
+  setStatus(text, level) {
+    this.el.status.textContent = text;
+    this.el.status.dataset.level = level;
+  }
+
+  setDriveTarget(selected) {
+    this.el["drive-target"].checked = selected;
+    this.root.classList.toggle("is-drive-target", selected);
+  }
+
+  /** Apply the server's CarPublic state. */
+  updateCar(car) {
+    this.car = car;
+    const { el } = this;
+    el.backend.textContent = car.backend ? car.backend : "";
+    el.link.textContent = car.connected ? "car online" : "car offline";
+    el.link.dataset.state = car.connected ? "ok" : "off";
+    if (car.estopped) {
+      el["estop-state"].textContent = "E-STOPPED";
+      el["estop-state"].dataset.state = "estopped";
+    } else {
+      el["estop-state"].textContent = car.armed ? "armed" : "disarmed";
+      el["estop-state"].dataset.state = car.armed ? "ok" : "warn";
+    }
+    el.model.textContent = car.model_id ? `model ${car.model_id}` : "no model";
+    this.root.classList.toggle("is-estopped", Boolean(car.estopped));
+    this.root.classList.toggle("is-offline", !car.connected);
+    el.offline.hidden = car.connected && this.framesShown > 0;
+    if (!car.connected) el.offline.textContent = "car offline";
+    if (car.fps !== null && car.fps !== undefined) el.fps.textContent = fmt(car.fps, 1);
+    if (car.latency_ms !== null && car.latency_ms !== undefined) el.latency.textContent = fmt(car.latency_ms, 0);
+    el["reported-mode"].textContent = car.mode || "–";
+    this.syncControls();
+  }
+
+  /** Put the controls in line with the last known server state, except those being edited. */
+  syncControls() {
+    const car = this.car;
+    if (!car) return;
+    const { el } = this;
+    const free = (control, node) => !this.busy.has(control) && document.activeElement !== node;
+    if (free("mode", el.mode) && car.mode) el.mode.value = car.mode;
+    if (free("throttle", el.throttle) && typeof car.throttle === "number") {
+      el.throttle.value = String(car.throttle);
+      el["throttle-value"].textContent = fmt(car.throttle);
+    }
+    if (free("delay", el.delay) && typeof car.artificial_delay_ms === "number") {
+      el.delay.value = String(car.artificial_delay_ms);
+    }
+    if (free("trim", el.trim) && typeof car.steering_trim === "number") el.trim.value = String(car.steering_trim);
+    const recording = car.recording;
+    el.record.setAttribute("aria-pressed", recording ? "true" : "false");
+    el.record.textContent = recording ? "Stop recording" : "Record";
+    if (recording && typeof recording.frames === "number") el["record-frames"].textContent = String(recording.frames);
+    const disabled = !car.connected;
+    for (const control of [el.mode, el.throttle, el.delay, el.trim, el.arm, el.reset]) control.disabled = disabled;
+  }
+
+  /** Apply one telemetry message (or a frame header, which carries the same fields). */
+  telemetry(t) {
+    const { el } = this;
+    el["applied-steering"].textContent = fmt(t.steering);
+    el["applied-throttle"].textContent = fmt(t.throttle);
+    el["pilot-steering"].textContent = fmt(t.pilot_steering);
+    el["pilot-throttle"].textContent = fmt(t.pilot_throttle);
+    el.label.textContent = fmt(t.label);
+    setBar(el["bar-steering"], t.steering);
+    setBar(el["bar-throttle"], t.throttle);
+    setBar(el["bar-pilot-steering"], t.pilot_steering);
+    setBar(el["bar-pilot-throttle"], t.pilot_throttle);
+    setBar(el["bar-label"], t.label);
+    el.speed.textContent = fmt(t.speed);
+    if (t.mode) el["reported-mode"].textContent = t.mode;
+    if (typeof t.fps === "number") el.fps.textContent = fmt(t.fps, 1);
+    if (typeof t.latency_ms === "number") el.latency.textContent = fmt(t.latency_ms, 0);
+    if (typeof t.recording_frames === "number") el["record-frames"].textContent = String(t.recording_frames);
+    if (Number.isInteger(t.seq) && t.seq > this.lastChartSeq) {
+      this.lastChartSeq = t.seq;
+      this.chart.push({ steering: t.steering, pilot_steering: t.pilot_steering, label: t.label, throttle: t.throttle });
+    }
+  }
+
+  /** Show a live frame. While the previous JPEG is still decoding only the newest one waits (slow tab skips). */
+  frame(header, jpeg) {
+    this.telemetry(header);
+    this.pendingJpeg = { seq: header.seq, jpeg };
+    if (!this.imageLoading) this.showPending();
+  }
+
+  showPending() {
+    const next = this.pendingJpeg;
+    if (next === null) return;
+    this.pendingJpeg = null;
+    const url = URL.createObjectURL(new Blob([next.jpeg], { type: "image/jpeg" }));
+    const previous = this.imageUrl;
+    this.imageUrl = url;
+    this.imageLoading = true;
+    this.el.camera.src = url;
+    this.el.camera.dataset.seq = String(next.seq);
+    this.el.camera.alt = `Camera of ${this.carId}, frame ${next.seq}`;
+    this.el.seq.textContent = String(next.seq);
+    // The old picture stays on screen until the new one decodes; its blob is no longer referenced.
+    if (previous) URL.revokeObjectURL(previous);
+  }
+
+  imageSettled() {
+    this.imageLoading = false;
+    this.framesShown += 1;
+    this.el.offline.hidden = this.car === null || this.car.connected;
+    this.showPending();
+  }
+
+  destroy() {
+    if (this.imageUrl) URL.revokeObjectURL(this.imageUrl);
+    this.imageUrl = null;
+    this.root.remove();
+  }
+}

@@ -1,0 +1,172 @@
+// Dashboard entry point: token, viewer websocket, one card per car, driving and e-stop.
+
+import { ApiClient, AuthError } from "./api.js";
+import { TokenPrompt, TokenStore } from "./auth.js";
+import { CarCard } from "./car_card.js";
+import { DriveController } from "./driving.js";
+import { Notices } from "./notices.js";
+import { driveMessage, estopMessage } from "./protocol.js";
+import { ViewerConnection } from "./viewer.js";
+
+const $ = (testid) => document.querySelector(`[data-testid="${testid}"]`);
+
+class Dashboard {
+  constructor() {
+    this.tokens = new TokenStore();
+    this.prompt = new TokenPrompt($("token-dialog"));
+    this.notices = new Notices($("notices"));
+    this.api = new ApiClient(() => this.tokens.get());
+    this.template = document.getElementById("car-card-template");
+    this.cards = new Map(); // car id -> CarCard
+    this.cars = new Map(); // car id -> last CarPublic
+    this.driveTarget = null;
+    this.asking = false;
+    this.viewer = new ViewerConnection(() => this.tokens.get(), {
+      onState: (state, detail) => this.showSocketState(state, detail),
+      onCars: (cars) => this.updateCars(cars),
+      onTelemetry: (msg) => this.cards.get(msg.car_id)?.telemetry(msg),
+      onFrame: (header, jpeg) => this.cards.get(header.car_id)?.frame(header, jpeg),
+      onProtocolError: (err) => this.notices.error(`viewer: ${err.message}`),
+      onUnauthorised: () => this.askForToken("The server refused the token."),
+      onHandshakeFailed: () => this.checkTokenAfterFailedHandshake(),
+    });
+    this.driving = new DriveController({
+      getTarget: () => this.driveTarget,
+      canDrive: (carId) => this.cars.get(carId)?.mode === "user",
+      sendDrive: (carId, command) => this.viewer.send(driveMessage(carId, command)),
+      estopAll: (source) => this.estopAll(source),
+      getMaxThrottle: () => Number($("max-drive-throttle").value),
+      onInputState: (text) => {
+        $("input-state").textContent = text;
+      },
+    });
+  }
+
+  start() {
+    this.tokens.adoptFromLocation();
+    const maxThrottle = $("max-drive-throttle");
+    maxThrottle.addEventListener("input", () => {
+      $("max-drive-throttle-value").textContent = Number(maxThrottle.value).toFixed(2);
+    });
+    $("estop-all").addEventListener("click", () => this.estopAll("button"));
+    $("change-token").addEventListener("click", () => this.askForToken(""));
+    this.driving.start();
+    if (this.tokens.get()) this.viewer.start();
+    else this.askForToken("");
+  }
+
+  async askForToken(reason) {
+    if (this.asking) return;
+    this.asking = true;
+    try {
+      const token = await this.prompt.ask(reason);
+      this.tokens.set(token);
+    } finally {
+      this.asking = false;
+    }
+    this.viewer.restart();
+  }
+
+  /** A websocket handshake failure hides its HTTP status from the page; ask the REST API whether it is the token. */
+  async checkTokenAfterFailedHandshake() {
+    try {
+      await this.api.listCars();
+    } catch (err) {
+      if (err instanceof AuthError) {
+        this.viewer.stop();
+        this.askForToken("The server refused the token.");
+      }
+    }
+  }
+
+  showSocketState(state, detail) {
+    const pill = $("ws-state");
+    const text = { connecting: "connecting…", open: "live", closed: "reconnecting", "auth-failed": "token refused" };
+    pill.textContent = text[state] || state;
+    pill.dataset.state = state;
+    pill.title = detail;
+  }
+
+  updateCars(cars) {
+    const seen = new Set();
+    for (const car of cars) {
+      if (!car || typeof car.car_id !== "string") continue;
+      seen.add(car.car_id);
+      this.cars.set(car.car_id, car);
+      let card = this.cards.get(car.car_id);
+      if (!card) {
+        card = new CarCard(this.template, car.car_id, this.cardActions());
+        this.cards.set(car.car_id, card);
+        this.insertCard(card);
+      }
+      card.updateCar(car);
+    }
+    for (const [carId, card] of this.cards) {
+      if (seen.has(carId)) continue;
+      card.destroy();
+      this.cards.delete(carId);
+      this.cars.delete(carId);
+    }
+    if (this.driveTarget === null || !this.cards.has(this.driveTarget)) {
+      this.driveTarget = this.cards.size > 0 ? this.cards.keys().next().value : null;
+    }
+    for (const [carId, card] of this.cards) card.setDriveTarget(carId === this.driveTarget);
+    $("no-cars").hidden = this.cards.size > 0;
+  }
+
+  /** Keep cards sorted by car id so they do not jump around as cars come and go. */
+  insertCard(card) {
+    const container = $("cars");
+    const after = [...container.children].find((node) => node.dataset.carId > card.carId);
+    container.insertBefore(card.root, after || null);
+  }
+
+  cardActions() {
+    return {
+      command: (carId, body) => this.run(() => this.api.command(carId, body)),
+      estop: (carId) => this.estop(carId, "button"),
+      toggleRecording: (carId, recording) =>
+        this.run(() => (recording ? this.api.stopSession(recording.session_id) : this.api.startSession(carId))),
+      selectDriveTarget: (carId) => {
+        this.driveTarget = carId;
+        for (const [id, card] of this.cards) card.setDriveTarget(id === carId);
+      },
+    };
+  }
+
+  /** Run a REST call; errors are shown to the operator, then passed on to the caller. */
+  async run(call) {
+    try {
+      return await call();
+    } catch (err) {
+      this.notices.error(err.message);
+      if (err instanceof AuthError) this.askForToken("The server refused the token.");
+      throw err;
+    }
+  }
+
+  /** E-stop one car by every path at once: the open websocket (fastest) and REST (acknowledged). */
+  async estop(carId, source) {
+    const card = this.cards.get(carId);
+    const viaSocket = this.viewer.send(estopMessage(carId));
+    card?.setStatus(`e-stop (${source}) sent${viaSocket ? " via websocket" : ""}…`, "pending");
+    try {
+      await this.run(() => this.api.estop(carId));
+      card?.setStatus(`e-stop (${source}): acked`, "ok");
+    } catch (err) {
+      card?.setStatus(`e-stop via REST failed: ${err.message}`, "error");
+    }
+  }
+
+  estopAll(source) {
+    if (this.cards.size === 0) {
+      this.notices.info("E-STOP: no cars to stop");
+      return;
+    }
+    for (const carId of this.cards.keys()) this.estop(carId, source);
+  }
+}
+
+const dashboard = new Dashboard();
+window.drivelab = dashboard; // for the console and the browser tests' diagnostics
+dashboard.start();
