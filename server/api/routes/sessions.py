@@ -1,0 +1,164 @@
+"""Recording sessions: start/stop, list, read frames and telemetry, delete (confirmed) and restore."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi.concurrency import run_in_threadpool
+
+from car_agent import recording as rec
+from server.db import DELETED, SessionRow
+from server.deps import DbDep, HubDep, Operator, ReadersDep, RecorderDep
+from server.models import (
+    FrameMarks,
+    FrameMarksPublic,
+    FramePage,
+    SessionCreate,
+    SessionPublic,
+    frame_public,
+)
+from server.recorder import AlreadyRecording, NotRecording, SessionBusy, SessionMissing
+
+router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=Operator)
+
+
+def _row(db: DbDep, session_id: str, *, deleted_ok: bool = False) -> SessionRow:
+    row = db.get_session(session_id)
+    if row is None or (row.status == DELETED and not deleted_ok):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session {session_id}")
+    return row
+
+
+def _public(row: SessionRow, recorder: RecorderDep) -> SessionPublic:
+    active = recorder.active.get(row.car_id)
+    if active is not None and active.session_id == row.id:
+        return SessionPublic.from_row(row, frame_count=active.frames)
+    return SessionPublic.from_row(row)
+
+
+@router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED)
+async def start_session(body: SessionCreate, hub: HubDep, recorder: RecorderDep) -> SessionPublic:
+    """Start recording a connected car: every frame from now on is stored and acked once durable."""
+    link = hub.cars.get(body.car_id)
+    if link is None or not link.connected:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"car {body.car_id} is not connected")
+    try:
+        row = await run_in_threadpool(recorder.start, body.car_id, link.state)
+    except AlreadyRecording as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    hub.notify_recording(body.car_id, row.id, True)
+    return SessionPublic.from_row(row)
+
+
+@router.post("/{session_id}/stop", response_model=SessionPublic)
+async def stop_session(session_id: str, hub: HubDep, recorder: RecorderDep) -> SessionPublic:
+    """Commit and close a recording."""
+    try:
+        row = await recorder.stop_session(session_id)
+    except SessionMissing as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    except NotRecording as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    hub.notify_recording(row.car_id, row.id, False)
+    return SessionPublic.from_row(row)
+
+
+@router.get("", response_model=list[SessionPublic])
+def list_sessions(
+    db: DbDep, recorder: RecorderDep, car_id: str | None = None, include_deleted: bool = False
+) -> list[SessionPublic]:
+    """Sessions, newest first."""
+    return [_public(r, recorder) for r in db.list_sessions(car_id=car_id, include_deleted=include_deleted)]
+
+
+@router.get("/{session_id}", response_model=SessionPublic)
+def get_session(session_id: str, db: DbDep, recorder: RecorderDep) -> SessionPublic:
+    return _public(_row(db, session_id, deleted_ok=True), recorder)
+
+
+def _reader(db: DbDep, readers: ReadersDep, session_id: str) -> rec.SessionReader:
+    row = _row(db, session_id)
+    try:
+        return readers.get(row.path)
+    except rec.RecordingError as exc:
+        raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, f"session {session_id}: {exc}") from exc
+
+
+@router.get("/{session_id}/frames", response_model=FramePage)
+def list_frames(
+    session_id: str,
+    db: DbDep,
+    readers: ReadersDep,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 500,
+) -> FramePage:
+    """Telemetry rows of the durable frames [offset, offset+limit)."""
+    r = _reader(db, readers, session_id)
+    n = len(r)
+    frames = [frame_public(i, r.header(i), i in r.deleted) for i in range(offset, min(n, offset + limit))]
+    return FramePage(session_id=session_id, total=n, offset=offset, frames=frames)
+
+
+@router.get(
+    "/{session_id}/frames/{index}.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}, "description": "the JPEG exactly as the car sent it"}},
+)
+def frame_jpeg(session_id: str, index: int, db: DbDep, readers: ReadersDep) -> Response:
+    r = _reader(db, readers, session_id)
+    try:
+        data = r.jpeg(index)
+    except IndexError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    return Response(data, media_type="image/jpeg")
+
+
+@router.post("/{session_id}/frames/delete", response_model=FrameMarksPublic)
+def delete_frames(session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:
+    """Mark frames deleted (restorable: the data stays; POST .../frames/restore undoes it)."""
+    return _marks(rec.mark_deleted, session_id, body, db, readers)
+
+
+@router.post("/{session_id}/frames/restore", response_model=FrameMarksPublic)
+def restore_frames(session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:
+    return _marks(rec.restore, session_id, body, db, readers)
+
+
+def _marks(fn, session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:  # type: ignore[no-untyped-def]
+    row = _row(db, session_id)
+    try:
+        marks = fn(row.path, body.indexes)
+    except rec.InvalidRecordError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+    return FrameMarksPublic(session_id=session_id, deleted=sorted(marks))
+
+
+@router.delete("/{session_id}", response_model=SessionPublic)
+def delete_session(
+    session_id: str,
+    db: DbDep,
+    recorder: RecorderDep,
+    readers: ReadersDep,
+    confirm: Annotated[str | None, Query(description="must repeat the session id")] = None,
+) -> SessionPublic:
+    """Delete a whole session: atomic move to trash, restorable with POST /api/sessions/{id}/restore."""
+    if confirm != session_id:
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, f"confirm with ?confirm={session_id}")
+    row = _row(db, session_id)
+    readers.forget(row.path)
+    try:
+        return SessionPublic.from_row(recorder.delete_session(session_id))
+    except SessionBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except SessionMissing as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+
+
+@router.post("/{session_id}/restore", response_model=SessionPublic)
+def restore_session(session_id: str, recorder: RecorderDep) -> SessionPublic:
+    """Bring a deleted session back from trash."""
+    try:
+        return SessionPublic.from_row(recorder.restore_session(session_id))
+    except SessionMissing as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc

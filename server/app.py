@@ -1,0 +1,97 @@
+"""The FastAPI app factory: create_app(settings); the lifespan opens the database, recorder and car hub."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from server.api.routes import cars, health, sessions
+from server.auth import TokenStore, is_weak
+from server.car_socket import car_endpoint
+from server.db import Database
+from server.hub import CarHub
+from server.recorder import Recorder
+from server.sessions_store import SessionReaders
+from server.settings import ServerSettings
+from server.viewer import viewer_endpoint
+
+log = logging.getLogger(__name__)
+
+
+class UnsafeExposureError(RuntimeError):
+    """Refusing to listen beyond loopback with a guessable operator token."""
+
+
+def check_exposure(settings: ServerSettings, tokens: TokenStore) -> list[str]:
+    """Warnings for a non-loopback bind; raises UnsafeExposureError when the operator token is weak."""
+    if settings.loopback:
+        return []
+    if is_weak(tokens.operator_token):
+        raise UnsafeExposureError(
+            f"refusing to listen on {settings.host} with a weak operator token (DRIVELAB_OPERATOR_TOKEN): "
+            "use at least 16 random characters, or unset it to use the generated one"
+        )
+    warnings = [
+        f"listening on {settings.host}: anyone on this network who has a token can drive the cars; "
+        "the tokens travel unencrypted over plain HTTP/ws, use a trusted lab network"
+    ]
+    if tokens.overridden:
+        warnings.append("the operator token comes from settings, not the generated one: keep it secret")
+    return warnings
+
+
+def create_app(settings: ServerSettings) -> FastAPI:
+    """Build the server app; nothing is opened until the lifespan starts."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        tokens = TokenStore(settings.data_dir, settings.operator_token)
+        for w in check_exposure(settings, tokens):
+            log.warning(w)
+        db = Database(settings.db_url)
+        recorder = Recorder(db, settings.sessions_dir, settings.trash_dir, sync_threads=settings.sync_threads)
+        hub = CarHub(
+            recorder,
+            heartbeat_interval_s=settings.heartbeat_interval_s,
+            command_timeout_s=settings.command_timeout_s,
+            commit_interval_s=settings.commit_interval_s,
+        )
+        readers = SessionReaders()
+        app.state.settings = settings
+        app.state.tokens = tokens
+        app.state.db = db
+        app.state.recorder = recorder
+        app.state.hub = hub
+        app.state.readers = readers
+        await hub.start()
+        try:
+            yield
+        finally:
+            await hub.stop()
+            recorder.close()
+            readers.close()
+            db.close()
+
+    app = FastAPI(
+        title="drivelab server",
+        summary="Lab console for end-to-end driving: cars, commands, recording sessions.",
+        description="REST API of the drivelab lab server. Every route except /api/health needs the operator "
+        "token as `Authorization: Bearer <token>`. Cars connect to the websocket /ws/car?token=<car token>; "
+        "dashboards to /ws/viewer?token=<operator token>.",
+        lifespan=lifespan,
+    )
+    app.include_router(health.router)
+    app.include_router(cars.router)
+    app.include_router(sessions.router)
+    app.add_api_websocket_route("/ws/car", car_endpoint)
+    app.add_api_websocket_route("/ws/viewer", viewer_endpoint)
+    if settings.web_dir.is_dir():
+        app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
+    else:
+        log.warning("no dashboard at %s; serving the API only", settings.web_dir)
+    return app

@@ -1,0 +1,111 @@
+"""The car websocket `/ws/car?token=<car token>`: hello, then frames/acks/events; bad input closes the link.
+
+Every message goes through car_agent.wire; a WireError closes this car's socket with the error's close code
+and a log line, and nothing else is affected.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+
+from fastapi import WebSocket, WebSocketDisconnect
+
+from car_agent import wire
+from server.auth import AuthError
+from server.hub import CarHub, CarLink
+
+log = logging.getLogger(__name__)
+
+HELLO_TIMEOUT_S = 5.0
+CLOSE_REPLACED = 4409
+CLOSE_PROTOCOL = 4400
+CLOSE_SERVER_ERROR = 1011
+
+
+def _reason(text: str) -> str:
+    """A websocket close reason must fit in 123 bytes."""
+    return text.encode()[:120].decode(errors="ignore")
+
+
+async def _receive(ws: WebSocket) -> bytes | str:
+    msg = await ws.receive()
+    if msg["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(msg.get("code", 1000))
+    data = msg.get("bytes")
+    return data if data is not None else msg.get("text") or ""
+
+
+async def _sender(ws: WebSocket, out: asyncio.Queue[str]) -> None:
+    while True:
+        await ws.send_text(await out.get())
+
+
+async def car_endpoint(ws: WebSocket) -> None:
+    """Serve one car connection until it closes or misbehaves."""
+    hub: CarHub = ws.app.state.hub
+    tokens = ws.app.state.tokens
+    await ws.accept()
+    peer = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
+    try:
+        token_car = tokens.car_for_token(ws.query_params.get("token"))
+    except AuthError as exc:
+        log.warning("car socket from %s refused: %s", peer, exc)
+        await ws.close(wire.CLOSE_AUTH, _reason(str(exc)))
+        return
+    link: CarLink | None = None
+    out: asyncio.Queue[str] = asyncio.Queue()
+    sender: asyncio.Task[None] | None = None
+    try:
+        first = await asyncio.wait_for(_receive(ws), HELLO_TIMEOUT_S)
+        hello = wire.decode_car_message(first)
+        if not isinstance(hello, wire.Hello):
+            raise wire.MalformedMessage("the first message must be hello")
+        if hello.car_id != token_car:
+            raise wire.AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
+        link = await hub.connect(hello, out, lambda code, reason: ws.close(code, reason))
+        sender = asyncio.create_task(_sender(ws, out))
+        await _serve(ws, hub, link)
+    except wire.WireError as exc:
+        who = link.car_id if link else token_car
+        log.warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
+        with contextlib.suppress(Exception):
+            await ws.close(exc.close_code, _reason(str(exc)))
+    except TimeoutError:
+        log.warning("car %s (%s): no hello within %.0f s", token_car, peer, HELLO_TIMEOUT_S)
+        with contextlib.suppress(Exception):
+            await ws.close(CLOSE_PROTOCOL, "no hello")
+    except WebSocketDisconnect:
+        pass
+    except Exception:
+        log.exception("car %s (%s): server error, closing the link", token_car, peer)
+        with contextlib.suppress(Exception):
+            await ws.close(CLOSE_SERVER_ERROR, "server error")
+    finally:
+        if sender is not None:
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await sender
+        if link is not None:
+            hub.disconnect(link, out)
+
+
+async def _serve(ws: WebSocket, hub: CarHub, link: CarLink) -> None:
+    while True:
+        msg = wire.decode_car_message(await _receive(ws))
+        if isinstance(msg, wire.Frame):
+            hub.on_frame(link, msg)
+        elif isinstance(msg, wire.Ack):
+            hub.on_ack(link, msg)
+        elif isinstance(msg, wire.StateReport):
+            hub.on_state(link, msg.state)
+        elif isinstance(msg, wire.Ping):
+            link.send(wire.encode_server_message(wire.Pong(t=msg.t, server_time=time.time())))
+        elif isinstance(msg, wire.ClockReport):
+            link.clock_offset_s = msg.clock_offset_s
+        elif isinstance(msg, wire.Event):
+            log.info("car %s event %s (%s): %s", link.car_id, msg.kind, msg.source, msg.detail)
+        elif isinstance(msg, wire.Hello):
+            raise wire.MalformedMessage("hello may only be sent once per connection")

@@ -1,0 +1,138 @@
+"""Database: SQLAlchemy 2 engine, tables and the session-metadata repository (SQLite by default)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from sqlalchemy import Float, Integer, String, create_engine, event, select
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+RECORDING = "recording"
+STOPPED = "stopped"
+DELETED = "deleted"
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class SessionRow(Base):
+    """One recording session's metadata; the frames live in the session folder (car_agent.recording)."""
+
+    __tablename__ = "sessions"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    car_id: Mapped[str] = mapped_column(String(64), index=True)
+    status: Mapped[str] = mapped_column(String(16), index=True)  # recording | stopped | deleted
+    source: Mapped[str] = mapped_column(String(16), default="live")
+    mode: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    model_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    throttle: Mapped[float | None] = mapped_column(Float, nullable=True)
+    artificial_delay_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
+    frame_count: Mapped[int] = mapped_column(Integer, default=0)
+    first_capture_time: Mapped[float | None] = mapped_column(Float, nullable=True)
+    last_capture_time: Mapped[float | None] = mapped_column(Float, nullable=True)
+    started_at: Mapped[float] = mapped_column(Float)
+    stopped_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    deleted_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    path: Mapped[str] = mapped_column(String(1024))
+
+    @property
+    def duration_s(self) -> float:
+        """Capture-clock span of the recorded frames (0 with fewer than two)."""
+        if self.first_capture_time is None or self.last_capture_time is None:
+            return 0.0
+        return self.last_capture_time - self.first_capture_time
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for url; SQLite gets WAL mode so readers never block the recorder's metadata writes."""
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+
+        @event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn, _record) -> None:  # type: ignore[no-untyped-def]
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+    else:
+        engine = create_engine(url, pool_pre_ping=True)
+    Base.metadata.create_all(engine)
+    return engine
+
+
+class Database:
+    """Owns the engine; hands out ORM sessions and a few named queries."""
+
+    def __init__(self, url: str) -> None:
+        self.engine = make_engine(url)
+        self._factory = sessionmaker(self.engine, expire_on_commit=False)
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        """An ORM session committed on success, rolled back on error."""
+        with self._factory() as s:
+            try:
+                yield s
+                s.commit()
+            except BaseException:
+                s.rollback()
+                raise
+
+    def add_session(self, row: SessionRow) -> None:
+        with self.session() as s:
+            s.add(row)
+
+    def get_session(self, session_id: str) -> SessionRow | None:
+        with self.session() as s:
+            return s.get(SessionRow, session_id)
+
+    def list_sessions(self, *, car_id: str | None = None, include_deleted: bool = False) -> list[SessionRow]:
+        with self.session() as s:
+            q = select(SessionRow).order_by(SessionRow.started_at.desc())
+            if car_id is not None:
+                q = q.where(SessionRow.car_id == car_id)
+            if not include_deleted:
+                q = q.where(SessionRow.status != DELETED)
+            return list(s.scalars(q))
+
+    def recording_session_for(self, car_id: str) -> SessionRow | None:
+        """The car's session still marked recording (e.g. left open by a crash), if any."""
+        with self.session() as s:
+            q = select(SessionRow).where(SessionRow.car_id == car_id, SessionRow.status == RECORDING)
+            return s.scalars(q.order_by(SessionRow.started_at.desc())).first()
+
+    def update_progress(
+        self, session_id: str, frame_count: int, first: float | None, last: float | None
+    ) -> None:
+        with self.session() as s:
+            row = s.get(SessionRow, session_id)
+            if row is not None:
+                row.frame_count = frame_count
+                row.first_capture_time = first
+                row.last_capture_time = last
+
+    def set_status(self, session_id: str, status: str, path: str | None = None) -> SessionRow | None:
+        """Move a session to stopped/deleted/recording (stamping the time); returns the updated row."""
+        now = time.time()
+        with self.session() as s:
+            row = s.get(SessionRow, session_id)
+            if row is None:
+                return None
+            row.status = status
+            if status == STOPPED:
+                row.stopped_at = row.stopped_at or now
+                row.deleted_at = None
+            elif status == DELETED:
+                row.deleted_at = now
+            if path is not None:
+                row.path = path
+            return row
+
+    def close(self) -> None:
+        self.engine.dispose()

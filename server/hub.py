@@ -1,0 +1,371 @@
+"""The car hub: each car's live state and link, frames in (dedup, record, fan out), commands and acks out.
+
+Everything here runs on the event loop and never awaits a car or a viewer: outgoing messages go through a
+per-car queue drained by that car's sender task, and viewers get "latest frame" slots (server.viewer), so
+one slow peer can only slow itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import logging
+import secrets
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from car_agent import wire
+from server.recorder import Recorder
+
+log = logging.getLogger(__name__)
+
+# Messages waiting for a car beyond this are dropped (heartbeats first): a car that does not read its
+# socket must not grow the server's memory.
+MAX_CAR_QUEUE = 256
+
+
+class HubError(Exception):
+    """Base of hub errors."""
+
+
+class CarNotConnected(HubError):
+    pass
+
+
+class LiveFrame:
+    """The latest frame of a car; the viewer message is built once, on first demand."""
+
+    __slots__ = ("_message", "car_id", "fps", "header", "jpeg", "received", "recording_frames")
+
+    def __init__(
+        self, car_id: str, header: wire.FrameHeader, jpeg: bytes, recording_frames: int | None, fps: float
+    ) -> None:
+        self.car_id = car_id
+        self.header = header
+        self.jpeg = jpeg
+        self.received = time.time()
+        self.recording_frames = recording_frames
+        self.fps = fps
+        self._message: bytes | None = None
+
+    def telemetry(self) -> dict[str, Any]:
+        h = self.header
+        return {
+            "car_id": self.car_id,
+            "seq": h.seq,
+            "capture_time": h.capture_time,
+            "steering": h.steering,
+            "throttle": h.throttle,
+            "pilot_steering": h.pilot_steering,
+            "pilot_throttle": h.pilot_throttle,
+            "label": h.label,
+            "mode": h.mode,
+            "speed": h.speed,
+            "pose": h.pose,
+            "compute_ms": h.compute_ms,
+            "latency_ms": h.latency_ms,
+            "fps": round(self.fps, 2),
+            "recording_frames": self.recording_frames,
+            "server_time": self.received,
+        }
+
+    def viewer_message(self) -> bytes:
+        """4-byte big-endian header length + JSON header {"type": "frame", ...telemetry} + JPEG."""
+        if self._message is None:
+            head = json.dumps({"type": "frame", **self.telemetry()}, separators=(",", ":")).encode()
+            self._message = len(head).to_bytes(4, "big") + head + self.jpeg
+        return self._message
+
+
+class ViewerSink(Protocol):
+    """What the hub needs from a connected viewer (server.viewer.Viewer)."""
+
+    def offer_frame(self, frame: LiveFrame) -> None: ...
+    def offer_cars(self, message: str) -> None: ...
+
+
+@dataclass
+class CarLink:
+    """One car as the hub knows it; kept after disconnect so the dashboard shows its last state."""
+
+    car_id: str
+    backend: str = ""
+    boot_id: str = ""
+    connected: bool = False
+    state: wire.CarState | None = None
+    model_id: str | None = None
+    clock_offset_s: float = 0.0
+    last_seen: float | None = None
+    last_seq: int | None = None
+    fps: float = 0.0
+    latency_ms: float | None = None
+    latest: LiveFrame | None = None
+    seen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest seq received
+    ack_pending: bool = False
+    out: asyncio.Queue[str] | None = None
+    pending: dict[str, asyncio.Future[wire.Ack]] = field(default_factory=dict)
+    close: Callable[[int, str], Awaitable[None]] | None = None
+    _fps_window: float = 0.0
+    _fps_count: int = 0
+
+    def send(self, message: str, *, droppable: bool = False) -> bool:
+        """Queue a message for the car's sender task; False if not connected (or dropped when full)."""
+        q = self.out
+        if q is None or not self.connected:
+            return False
+        if q.qsize() >= MAX_CAR_QUEUE and droppable:
+            return False
+        q.put_nowait(message)
+        return True
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    command_id: str
+    status: str  # acked | failed | timeout
+    detail: str | None = None
+
+
+class CarHub:
+    """Live cars, viewers, recording hand-off, group-commit acks and heartbeats."""
+
+    def __init__(
+        self,
+        recorder: Recorder,
+        *,
+        heartbeat_interval_s: float = 0.1,
+        command_timeout_s: float = 2.0,
+        commit_interval_s: float = 0.005,
+    ) -> None:
+        self.recorder = recorder
+        self.cars: dict[str, CarLink] = {}
+        self.viewers: set[ViewerSink] = set()
+        self.heartbeat_interval_s = heartbeat_interval_s
+        self.command_timeout_s = command_timeout_s
+        self.commit_interval_s = commit_interval_s
+        self._dirty = asyncio.Event()
+        self._acks: set[str] = set()  # cars with frames to acknowledge
+        self._tasks: list[asyncio.Task[None]] = []
+        self._ids = itertools.count(1)
+        self._prefix = secrets.token_hex(3)
+
+    async def start(self) -> None:
+        self._tasks = [
+            asyncio.create_task(self._commit_loop(), name="hub-commit"),
+            asyncio.create_task(self._heartbeat_loop(), name="hub-heartbeat"),
+        ]
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        self._tasks = []
+
+    # ---- cars ---------------------------------------------------------------------------------------
+
+    async def connect(
+        self, hello: wire.Hello, out: asyncio.Queue[str], close: Callable[[int, str], Awaitable[None]]
+    ) -> CarLink:
+        """Register a car that said hello; replaces (closes) an older link of the same car."""
+        link = self.cars.get(hello.car_id)
+        if link is not None and link.connected and link.close is not None:
+            log.warning("car %s: new connection replaces the old one", hello.car_id)
+            old_close = link.close
+            self._drop_link(link)
+            with contextlib.suppress(Exception):
+                await old_close(1000, "replaced by a new connection")
+        if link is None:
+            link = CarLink(hello.car_id)
+            self.cars[hello.car_id] = link
+        link.backend = hello.backend
+        link.boot_id = hello.boot_id
+        link.state = hello.state
+        link.model_id = hello.model_id
+        link.clock_offset_s = hello.clock_offset_s
+        link.connected = True
+        link.out = out
+        link.close = close
+        link.last_seen = time.time()
+        self.recorder.resume(hello.car_id)
+        log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
+        self.broadcast_cars()
+        return link
+
+    def _drop_link(self, link: CarLink) -> None:
+        link.connected = False
+        link.out = None
+        link.close = None
+        for fut in link.pending.values():
+            if not fut.done():
+                fut.set_result(wire.Ack(command_id="lost", ok=False, error="car disconnected"))
+        link.pending.clear()
+
+    def disconnect(self, link: CarLink, out: asyncio.Queue[str]) -> None:
+        """The car's socket closed (only if this queue is still the car's current link)."""
+        if link.out is out:
+            self._drop_link(link)
+            log.info("car %s disconnected", link.car_id)
+            self.broadcast_cars()
+
+    def on_frame(self, link: CarLink, frame: wire.Frame) -> None:
+        """A frame from a car: dedup by (car, boot, seq), record, publish to viewers, schedule its ack."""
+        h = frame.header
+        boot = link.boot_id
+        last = link.seen.get(boot)
+        active = self.recorder.active.get(link.car_id)
+        if active is not None:
+            written = active.writer.last_seq(boot)
+            if written is not None and (last is None or written > last):
+                last = written
+        now = time.time()
+        link.last_seen = now
+        if last is None or h.seq > last:
+            link.seen[boot] = h.seq
+            if active is not None:
+                self.recorder.append(active, boot, h, frame.jpeg, link.clock_offset_s)
+            self._update_rate(link, now)
+            link.last_seq = h.seq
+            link.latency_ms = h.latency_ms
+            live = LiveFrame(link.car_id, h, frame.jpeg, active.frames if active else None, link.fps)
+            link.latest = live
+            for v in self.viewers:
+                v.offer_frame(live)
+        link.ack_pending = True
+        self._acks.add(link.car_id)
+        self._dirty.set()
+
+    @staticmethod
+    def _update_rate(link: CarLink, now: float) -> None:
+        link._fps_count += 1
+        span = now - link._fps_window
+        if span >= 1.0:
+            link.fps = link._fps_count / span if link._fps_window else 0.0
+            link._fps_window, link._fps_count = now, 0
+
+    def on_ack(self, link: CarLink, ack: wire.Ack) -> None:
+        fut = link.pending.pop(ack.command_id, None)
+        if ack.state is not None:
+            self.on_state(link, ack.state)
+        if fut is not None and not fut.done():
+            fut.set_result(ack)
+        elif fut is None:
+            log.debug("car %s: ack for unknown command %s", link.car_id, ack.command_id)
+
+    def on_state(self, link: CarLink, state: wire.CarState) -> None:
+        if state != link.state:
+            link.state = state
+            link.model_id = state.model_id
+            self.broadcast_cars()
+
+    # ---- commands -----------------------------------------------------------------------------------
+
+    def _new_command_id(self) -> str:
+        return f"c{self._prefix}-{next(self._ids)}"
+
+    def post_command(self, car_id: str, command: wire.AnyCommand) -> tuple[str, asyncio.Future[wire.Ack]]:
+        """Queue a command for the car; returns its id and a future resolved by the car's ack."""
+        link = self.cars.get(car_id)
+        if link is None or not link.connected:
+            raise CarNotConnected(f"car {car_id} is not connected")
+        cid = self._new_command_id()
+        fut: asyncio.Future[wire.Ack] = asyncio.get_running_loop().create_future()
+        link.pending[cid] = fut
+        link.send(wire.encode_server_message(wire.CommandMessage(id=cid, command=command)))
+        return cid, fut
+
+    async def command(
+        self, car_id: str, command: wire.AnyCommand, timeout_s: float | None = None
+    ) -> CommandResult:
+        """Send a command and wait for the car's ack (up to command_timeout_s)."""
+        cid, fut = self.post_command(car_id, command)
+        try:
+            ack = await asyncio.wait_for(asyncio.shield(fut), timeout_s or self.command_timeout_s)
+        except TimeoutError:
+            link = self.cars.get(car_id)
+            if link is not None:
+                link.pending.pop(cid, None)
+            return CommandResult(
+                cid, "timeout", f"no ack from {car_id} within {timeout_s or self.command_timeout_s} s"
+            )
+        if ack.ok:
+            return CommandResult(cid, "acked", None)
+        return CommandResult(cid, "failed", ack.error or "refused by the car")
+
+    def notify_recording(self, car_id: str, session_id: str, on: bool) -> None:
+        """Tell the car (no wait) and the viewers that recording started or stopped."""
+        with contextlib.suppress(CarNotConnected):
+            self.post_command(car_id, wire.Record(on=on, session_id=session_id))
+        self.broadcast_cars()
+
+    def drive(self, car_id: str, steering: float, throttle: float) -> bool:
+        """Forward remote-user driving (not acked); False if the car is not connected."""
+        link = self.cars.get(car_id)
+        if link is None:
+            return False
+        msg = wire.Drive(steering=steering, throttle=throttle, client_time=time.time())
+        return link.send(wire.encode_server_message(msg), droppable=True)
+
+    # ---- viewers ------------------------------------------------------------------------------------
+
+    def cars_message(self) -> str:
+        from server.models import car_public
+
+        return json.dumps(
+            {
+                "type": "cars",
+                "cars": [car_public(self, link).model_dump(mode="json") for link in self.cars.values()],
+            }
+        )
+
+    def broadcast_cars(self) -> None:
+        if not self.viewers:
+            return
+        msg = self.cars_message()
+        for v in self.viewers:
+            v.offer_cars(msg)
+
+    # ---- background loops ---------------------------------------------------------------------------
+
+    async def _commit_loop(self) -> None:
+        """Group commit: fsync every recording with new frames, then ack each car up to what is durable."""
+        while True:
+            await self._dirty.wait()
+            if self.commit_interval_s:
+                await asyncio.sleep(self.commit_interval_s)
+            self._dirty.clear()
+            cars, self._acks = self._acks, set()
+            snapshot = {}
+            for car_id in cars:
+                link = self.cars.get(car_id)
+                if link is not None and link.ack_pending and link.boot_id in link.seen:
+                    link.ack_pending = False
+                    snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
+            batch = self.recorder.take_dirty()
+            failed: set[str] = set()
+            if batch:
+                done = {a.car_id for a in await self.recorder.commit(batch)}
+                failed = {a.car_id for a in batch} - done
+            for car_id, (link, boot, seq) in snapshot.items():
+                if car_id in failed:
+                    link.ack_pending = True
+                    self._acks.add(car_id)
+                    continue
+                link.send(wire.encode_server_message(wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)))
+            if failed:
+                await asyncio.sleep(0.5)  # a failing disk: retry, do not spin
+                self._dirty.set()
+
+    async def _heartbeat_loop(self) -> None:
+        """Heartbeat every connected car; the car's watchdog stops it when these stop."""
+        while True:
+            msg = wire.encode_server_message(wire.Heartbeat(server_time=time.time()))
+            for link in self.cars.values():
+                if link.connected:
+                    link.send(msg, droppable=True)
+            await asyncio.sleep(self.heartbeat_interval_s)

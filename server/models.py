@@ -1,0 +1,182 @@
+"""REST models: one per role (Create for request bodies, Public for responses), shared with the viewer."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from car_agent.wire import Ident
+from server.db import SessionRow
+
+if TYPE_CHECKING:
+    from server.hub import CarHub, CarLink
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+class RecordingPublic(BaseModel):
+    session_id: str
+    frames: int
+
+
+class CarPublic(BaseModel):
+    """A car as the dashboard sees it."""
+
+    car_id: str
+    connected: bool
+    backend: str
+    mode: str | None
+    model_id: str | None
+    throttle: float | None
+    steering_trim: float | None
+    artificial_delay_ms: float | None
+    armed: bool | None
+    estopped: bool | None
+    recording: RecordingPublic | None
+    last_seq: int | None
+    fps: float
+    latency_ms: float | None
+    last_seen: float | None  # unix seconds
+
+
+def car_public(hub: CarHub, link: CarLink) -> CarPublic:
+    """The public view of one car link."""
+    st = link.state
+    active = hub.recorder.active.get(link.car_id)
+    return CarPublic(
+        car_id=link.car_id,
+        connected=link.connected,
+        backend=link.backend,
+        mode=st.mode if st else None,
+        model_id=link.model_id,
+        throttle=st.throttle if st else None,
+        steering_trim=st.steering_trim if st else None,
+        artificial_delay_ms=st.artificial_delay_ms if st else None,
+        armed=st.armed if st else None,
+        estopped=st.estopped if st else None,
+        recording=RecordingPublic(session_id=active.session_id, frames=active.frames) if active else None,
+        last_seq=link.last_seq,
+        fps=round(link.fps, 2),
+        latency_ms=link.latency_ms,
+        last_seen=link.last_seen,
+    )
+
+
+class CommandPublic(BaseModel):
+    """The outcome of a command: acked by the car, failed (the car said why), or timeout."""
+
+    command_id: str
+    status: Literal["acked", "failed", "timeout"]
+    detail: str | None = None
+
+
+class CarTokenPublic(BaseModel):
+    car_id: str
+    token: str
+
+
+class SessionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    car_id: Ident
+
+
+class SessionPublic(BaseModel):
+    """A recording session's metadata."""
+
+    session_id: str
+    car_id: str
+    status: Literal["recording", "stopped", "deleted"]
+    source: str
+    mode: str | None
+    model_id: str | None
+    throttle: float | None
+    artificial_delay_ms: float | None
+    frame_count: int
+    duration_s: float
+    started_at: float
+    stopped_at: float | None
+    deleted_at: float | None
+
+    @classmethod
+    def from_row(cls, row: SessionRow, frame_count: int | None = None) -> SessionPublic:
+        return cls(
+            session_id=row.id,
+            car_id=row.car_id,
+            status=row.status,  # type: ignore[arg-type]
+            source=row.source,
+            mode=row.mode,
+            model_id=row.model_id,
+            throttle=row.throttle,
+            artificial_delay_ms=row.artificial_delay_ms,
+            frame_count=row.frame_count if frame_count is None else frame_count,
+            duration_s=row.duration_s,
+            started_at=row.started_at,
+            stopped_at=row.stopped_at,
+            deleted_at=row.deleted_at,
+        )
+
+
+class FramePublic(BaseModel):
+    """Telemetry of one stored frame (the JPEG is at /api/sessions/{id}/frames/{index}.jpg)."""
+
+    index: int
+    segment: str
+    seq: int
+    capture_time: float
+    wall_time: float
+    steering: float
+    throttle: float
+    pilot_steering: float | None
+    pilot_throttle: float | None
+    label: float | None
+    mode: str
+    compute_ms: float | None
+    latency_ms: float | None
+    speed: float | None
+    pose: tuple[float, float, float] | None
+    deleted: bool
+
+
+class FramePage(BaseModel):
+    session_id: str
+    total: int
+    offset: int
+    frames: list[FramePublic]
+
+
+class FrameMarks(BaseModel):
+    """Frame indexes to mark deleted or restore."""
+
+    model_config = ConfigDict(extra="forbid")
+    indexes: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=1_000_000)]
+
+
+class FrameMarksPublic(BaseModel):
+    session_id: str
+    deleted: list[int]
+
+
+def frame_public(index: int, header: dict[str, Any], deleted: bool) -> FramePublic:
+    pose = header.get("pose")
+    return FramePublic(
+        index=index,
+        segment=header["segment"],
+        seq=header["seq"],
+        capture_time=header["capture_time"],
+        wall_time=header["wall_time"],
+        steering=header["steering"],
+        throttle=header["throttle"],
+        pilot_steering=header.get("pilot_steering"),
+        pilot_throttle=header.get("pilot_throttle"),
+        label=header.get("label"),
+        mode=header["mode"],
+        compute_ms=header.get("compute_ms"),
+        latency_ms=header.get("latency_ms"),
+        speed=header.get("speed"),
+        pose=tuple(pose) if pose else None,
+        deleted=deleted,
+    )

@@ -1,0 +1,286 @@
+"""Recording service: one SessionWriter per recording car, group commit (fsync a batch, then ack it).
+
+Frames are appended on the event loop (memory only); a commit task runs `sync()` for every writer with new
+frames in a small thread pool, then calls back with the cars whose frames are now durable so the hub can
+send each one `frame_ack`. Session metadata goes to the database; the frames stay in the session folder
+(format: car_agent.recording).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import secrets
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from car_agent import recording as rec
+from car_agent.wire import CarState, FrameHeader
+from server.db import DELETED, RECORDING, STOPPED, Database, SessionRow
+
+log = logging.getLogger(__name__)
+
+
+class RecorderError(Exception):
+    """Base of recording-service errors."""
+
+
+class AlreadyRecording(RecorderError):
+    pass
+
+
+class NotRecording(RecorderError):
+    pass
+
+
+class SessionMissing(RecorderError):
+    pass
+
+
+class SessionBusy(RecorderError):
+    """The session is still recording (stop it first)."""
+
+
+def new_session_id() -> str:
+    """Sortable, unique and a valid wire Ident: s20250101-120000-1a2b3c."""
+    return time.strftime("s%Y%m%d-%H%M%S-", time.gmtime()) + secrets.token_hex(3)
+
+
+@dataclass
+class ActiveRecording:
+    """A session being written: its writer and what the database needs at stop."""
+
+    session_id: str
+    car_id: str
+    writer: rec.SessionWriter
+    first_capture: float | None = None
+    last_capture: float | None = None
+    committed_at: float = field(default_factory=time.monotonic)
+    failed: bool = False
+
+    @property
+    def frames(self) -> int:
+        return self.writer.count
+
+
+class Recorder:
+    """Starts, resumes, feeds, commits and stops recordings; lists and deletes sessions."""
+
+    def __init__(self, db: Database, sessions_dir: Path, trash_dir: Path, *, sync_threads: int = 4) -> None:
+        self.db = db
+        self.sessions_dir = sessions_dir
+        self.trash_dir = trash_dir
+        sessions_dir.mkdir(parents=True, exist_ok=True)
+        trash_dir.mkdir(parents=True, exist_ok=True)
+        self.active: dict[str, ActiveRecording] = {}  # by car_id
+        self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
+        self._dirty: set[str] = set()
+
+    # ---- lifecycle ----------------------------------------------------------------------------------
+
+    def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+        """Open a new session for car_id; raises AlreadyRecording."""
+        if car_id in self.active:
+            raise AlreadyRecording(f"car {car_id} is already recording {self.active[car_id].session_id}")
+        session_id = new_session_id()
+        path = self.sessions_dir / session_id
+        meta = rec.SessionMeta(
+            session_id=session_id,
+            car_id=car_id,
+            created_at=time.time(),
+            source=source,
+            mode=state.mode if state else None,
+            model_id=state.model_id if state else None,
+            throttle=state.throttle if state else None,
+            artificial_delay_ms=state.artificial_delay_ms if state else None,
+        )
+        writer = rec.SessionWriter.create(path, meta)
+        row = SessionRow(
+            id=session_id,
+            car_id=car_id,
+            status=RECORDING,
+            source=source,
+            mode=meta.mode,
+            model_id=meta.model_id,
+            throttle=meta.throttle,
+            artificial_delay_ms=meta.artificial_delay_ms,
+            frame_count=0,
+            started_at=meta.created_at,
+            path=str(path),
+        )
+        self.db.add_session(row)
+        self.active[car_id] = ActiveRecording(session_id, car_id, writer)
+        log.info("car %s: recording session %s", car_id, session_id)
+        return row
+
+    def resume(self, car_id: str) -> ActiveRecording | None:
+        """Reopen a session the database still marks recording (server restarted mid-session)."""
+        if car_id in self.active:
+            return self.active[car_id]
+        row = self.db.recording_session_for(car_id)
+        if row is None:
+            return None
+        try:
+            writer = rec.SessionWriter.open(row.path)
+        except rec.RecordingError as exc:
+            log.error("car %s: cannot resume session %s (%s); marking it stopped", car_id, row.id, exc)
+            self.db.set_status(row.id, STOPPED)
+            return None
+        active = ActiveRecording(
+            row.id, car_id, writer, first_capture=row.first_capture_time, last_capture=row.last_capture_time
+        )
+        self.active[car_id] = active
+        log.info("car %s: resumed session %s at frame %d", car_id, row.id, writer.count)
+        return active
+
+    def append(
+        self, active: ActiveRecording, boot_id: str, h: FrameHeader, jpeg: bytes, offset: float
+    ) -> None:
+        """Buffer one frame of a recording car (durable at the next commit)."""
+        active.writer.append(
+            segment=boot_id,
+            seq=h.seq,
+            capture_time=h.capture_time,
+            wall_time=h.capture_time + offset,
+            steering=h.steering,
+            throttle=h.throttle,
+            mode=h.mode,
+            jpeg=jpeg,
+            pilot_steering=h.pilot_steering,
+            pilot_throttle=h.pilot_throttle,
+            label=h.label,
+            compute_ms=h.compute_ms,
+            speed=h.speed,
+            pose=h.pose,
+            latency_ms=h.latency_ms,
+        )
+        if active.first_capture is None:
+            active.first_capture = h.capture_time
+        active.last_capture = h.capture_time
+        self._dirty.add(active.car_id)
+
+    async def stop(self, car_id: str) -> SessionRow:
+        """Commit and close the car's session; raises NotRecording."""
+        active = self.active.pop(car_id, None)
+        if active is None:
+            raise NotRecording(f"car {car_id} is not recording")
+        self._dirty.discard(car_id)
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._pool, active.writer.close)
+        return await loop.run_in_executor(self._pool, self._finish, active)
+
+    def _finish(self, active: ActiveRecording) -> SessionRow:
+        self.db.update_progress(
+            active.session_id, active.writer.count, active.first_capture, active.last_capture
+        )
+        row = self.db.set_status(active.session_id, STOPPED)
+        assert row is not None
+        log.info("session %s stopped with %d frames", active.session_id, row.frame_count)
+        return row
+
+    async def stop_session(self, session_id: str) -> SessionRow:
+        """Stop by session id: the live recording, or a session left marked recording with no car."""
+        for car_id, active in list(self.active.items()):
+            if active.session_id == session_id:
+                return await self.stop(car_id)
+        row = self.db.get_session(session_id)
+        if row is None or row.status == DELETED:
+            raise SessionMissing(f"no session {session_id}")
+        if row.status != RECORDING:
+            raise NotRecording(f"session {session_id} is not recording")
+        return await asyncio.get_running_loop().run_in_executor(self._pool, self._close_orphan, row)
+
+    def _close_orphan(self, row: SessionRow) -> SessionRow:
+        with rec.SessionReader(row.path) as r:
+            n = len(r)
+            first = r.header(0)["capture_time"] if n else None
+            last = r.header(-1)["capture_time"] if n else None
+        self.db.update_progress(row.id, n, first, last)
+        out = self.db.set_status(row.id, STOPPED)
+        assert out is not None
+        return out
+
+    # ---- group commit -------------------------------------------------------------------------------
+
+    def take_dirty(self) -> list[ActiveRecording]:
+        """The recordings with frames appended since the last commit (and forget them)."""
+        dirty, self._dirty = self._dirty, set()
+        return [self.active[c] for c in dirty if c in self.active]
+
+    async def commit(self, batch: list[ActiveRecording]) -> list[ActiveRecording]:
+        """fsync every writer in batch concurrently; returns those now durable (failures are logged)."""
+        loop = asyncio.get_running_loop()
+        results = await asyncio.gather(
+            *(loop.run_in_executor(self._pool, a.writer.sync) for a in batch), return_exceptions=True
+        )
+        done = []
+        now = time.monotonic()
+        for active, result in zip(batch, results, strict=True):
+            if isinstance(result, BaseException):
+                if not active.failed:
+                    log.error(
+                        "session %s: commit failed: %r (frames stay unacknowledged)",
+                        active.session_id,
+                        result,
+                    )
+                active.failed = True
+                self._dirty.add(active.car_id)
+            else:
+                active.failed = False
+                done.append(active)
+                if now - active.committed_at > 1.0:  # progress in the DB about once a second
+                    active.committed_at = now
+                    self._pool.submit(
+                        self.db.update_progress,
+                        active.session_id,
+                        result,
+                        active.first_capture,
+                        active.last_capture,
+                    )
+        return done
+
+    # ---- stored sessions ----------------------------------------------------------------------------
+
+    def delete_session(self, session_id: str) -> SessionRow:
+        """Move the session folder to trash (one atomic rename, restorable) and mark the row deleted."""
+        row = self.db.get_session(session_id)
+        if row is None or row.status == DELETED:
+            raise SessionMissing(f"no session {session_id}")
+        if row.status == RECORDING:
+            raise SessionBusy(f"session {session_id} is recording; stop it first")
+        src = Path(row.path)
+        dst = self.trash_dir / session_id
+        if src.exists():
+            os.rename(src, dst)
+        out = self.db.set_status(session_id, DELETED, path=str(dst))
+        assert out is not None
+        return out
+
+    def restore_session(self, session_id: str) -> SessionRow:
+        """Undo delete_session."""
+        row = self.db.get_session(session_id)
+        if row is None or row.status != DELETED:
+            raise SessionMissing(f"no deleted session {session_id}")
+        dst = self.sessions_dir / session_id
+        if Path(row.path).exists():
+            os.rename(row.path, dst)
+        out = self.db.set_status(session_id, STOPPED, path=str(dst))
+        assert out is not None
+        return out
+
+    def close(self) -> None:
+        """Stop every recording (sync, close, mark stopped) and shut the thread pool down.
+
+        Only a crash leaves a session marked recording; the car's next connection then resumes it.
+        """
+        for active in list(self.active.values()):
+            try:
+                active.writer.close()
+                self._finish(active)
+            except (OSError, rec.RecordingError) as exc:
+                log.error("session %s: close failed: %r", active.session_id, exc)
+        self.active.clear()
+        self._pool.shutdown(wait=True)

@@ -1,0 +1,73 @@
+"""Running the app under uvicorn the same way everywhere: the CLI, the test fixtures, the benchmark."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from typing import Any
+
+import uvicorn
+
+from car_agent import wire
+from server.app import create_app
+from server.settings import ServerSettings
+
+log = logging.getLogger(__name__)
+
+# Messages up to 4x the protocol limit reach the wire module, which closes with 4413 and a reason;
+# beyond that uvicorn closes with 1009 before buffering more.
+WS_MAX_SIZE = 4 * wire.MAX_MESSAGE_BYTES
+
+
+def uvicorn_config(settings: ServerSettings, app: Any = None, **overrides: Any) -> uvicorn.Config:
+    """The uvicorn configuration of the drivelab server for these settings (app: create_app(settings))."""
+    kwargs: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "ws_max_size": WS_MAX_SIZE,
+        # JPEG does not compress: permessage-deflate would only burn CPU on every frame.
+        "ws_per_message_deflate": False,
+        "log_level": "info",
+        "lifespan": "on",
+        "timeout_graceful_shutdown": 3,
+    }
+    kwargs.update(overrides)
+    return uvicorn.Config(app if app is not None else create_app(settings), **kwargs)
+
+
+def serve(settings: ServerSettings, **overrides: Any) -> None:
+    """Run the server in this thread until interrupted (Ctrl-C / SIGTERM)."""
+    uvicorn.Server(uvicorn_config(settings, **overrides)).run()
+
+
+class ThreadedServer:
+    """The server on an already-bound loopback socket in a background thread (tests, benchmarks)."""
+
+    def __init__(self, settings: ServerSettings, **overrides: Any) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((settings.host, settings.port))
+        self.port: int = self.sock.getsockname()[1]
+        self.app = create_app(settings)
+        self.config = uvicorn_config(settings, self.app, **{"log_level": "warning", **overrides})
+        self.server = uvicorn.Server(self.config)
+        self.thread = threading.Thread(target=self._run, name="uvicorn", daemon=True)
+
+    def _run(self) -> None:
+        self.server.run(sockets=[self.sock])
+
+    def start(self, timeout_s: float = 20.0) -> ThreadedServer:
+        self.thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("the server did not start")
+            time.sleep(0.01)
+        return self
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout_s)
+        self.sock.close()

@@ -1,0 +1,60 @@
+"""Server settings: pydantic-settings with the DRIVELAB_ env prefix; the CLI overrides individual fields."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+class ServerSettings(BaseSettings):
+    """Everything the lab server needs to start; built once and passed to create_app(settings)."""
+
+    model_config = SettingsConfigDict(env_prefix="DRIVELAB_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Path("./drivelab-data")
+    # None: SQLite file <data_dir>/drivelab.sqlite3; e.g. postgresql+psycopg://user@host/db for PostgreSQL.
+    database_url: str | None = None
+    web_dir: Path = DEFAULT_WEB_DIR
+    # Overrides of the generated operator token (e.g. from a secret store). Weak values are refused
+    # off-loopback by check_exposure().
+    operator_token: str | None = None
+    heartbeat_interval_s: float = Field(0.1, gt=0.0, le=0.25)  # the car's watchdog trips at 0.5 s
+    command_timeout_s: float = Field(2.0, gt=0.0, le=30.0)
+    # Longest a frame waits before its group commit starts; fsync batches form while the previous one runs.
+    commit_interval_s: float = Field(0.005, ge=0.0, le=1.0)
+    sync_threads: int = Field(4, ge=1, le=64)
+    viewer_telemetry_hz: float = Field(5.0, gt=0.0, le=50.0)
+    viewer_queue_frames: int = Field(2, ge=1, le=64)  # per viewer and car: unsent latest frames kept
+
+    @property
+    def sqlite_path(self) -> Path:
+        return self.data_dir / "drivelab.sqlite3"
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{self.sqlite_path}"
+
+    @property
+    def sessions_dir(self) -> Path:
+        return self.data_dir / "sessions"
+
+    @property
+    def trash_dir(self) -> Path:
+        return self.data_dir / "trash"
+
+    @property
+    def loopback(self) -> bool:
+        """True when the server only listens on this machine."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False

@@ -1,0 +1,133 @@
+"""The dashboard websocket `/ws/viewer?token=<operator token>`: latest frames, telemetry and car lists out,
+driving and e-stop in. A slow viewer skips frames; a car is never blocked by a viewer.
+
+Server -> browser: text `cars` and `telemetry` JSON; binary frames = 4-byte big-endian header length +
+JSON header {"type": "frame", "car_id", "seq", ...telemetry} + JPEG bytes.
+Browser -> server: {"type": "drive", "car_id", "steering", "throttle"} and {"type": "estop", "car_id"}.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from typing import Any
+
+from fastapi import WebSocket, WebSocketDisconnect
+
+from car_agent import wire
+from server.auth import AuthError
+from server.hub import CarHub, CarNotConnected, LiveFrame
+
+log = logging.getLogger(__name__)
+
+# The one list of viewer message types; web/js mirrors it and a test fails if the two drift.
+VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame")
+VIEWER_CLIENT_TYPES: tuple[str, ...] = ("drive", "estop")
+VIEWER_MESSAGE_TYPES: tuple[str, ...] = VIEWER_SERVER_TYPES + VIEWER_CLIENT_TYPES
+MAX_VIEWER_MESSAGE = 4096
+
+
+class ViewerMessageError(ValueError):
+    """A browser message that cannot be accepted."""
+
+
+class Viewer:
+    """One dashboard connection: per-car latest frame slots plus the latest car list, sent by one task."""
+
+    def __init__(self, ws: WebSocket, telemetry_hz: float) -> None:
+        self.ws = ws
+        self._frames: dict[str, LiveFrame] = {}
+        self._cars: str | None = None
+        self._wake = asyncio.Event()
+        self._telemetry_period = 1.0 / telemetry_hz
+        self._telemetry_sent: dict[str, float] = {}
+        self.skipped = 0
+
+    def offer_frame(self, frame: LiveFrame) -> None:
+        """Replace the car's pending frame (counting a skip if one was still unsent)."""
+        if frame.car_id in self._frames:
+            self.skipped += 1
+        self._frames[frame.car_id] = frame
+        self._wake.set()
+
+    def offer_cars(self, message: str) -> None:
+        self._cars = message
+        self._wake.set()
+
+    async def run_sender(self) -> None:
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            if self._cars is not None:
+                msg, self._cars = self._cars, None
+                await self.ws.send_text(msg)
+            while self._frames:
+                car_id = next(iter(self._frames))
+                frame = self._frames.pop(car_id)
+                await self.ws.send_bytes(frame.viewer_message())
+                now = time.monotonic()
+                if now - self._telemetry_sent.get(car_id, -math.inf) >= self._telemetry_period:
+                    self._telemetry_sent[car_id] = now
+                    await self.ws.send_text(json.dumps({"type": "telemetry", **frame.telemetry()}))
+
+
+def parse_viewer_message(text: str) -> dict[str, Any]:
+    """Validate a browser message; raises ViewerMessageError with a reason."""
+    if len(text) > MAX_VIEWER_MESSAGE:
+        raise ViewerMessageError("message too large")
+    try:
+        msg = json.loads(text)
+    except ValueError as exc:
+        raise ViewerMessageError(f"not JSON: {exc}") from exc
+    if not isinstance(msg, dict) or msg.get("type") not in VIEWER_CLIENT_TYPES:
+        raise ViewerMessageError(
+            f"unknown message type {msg.get('type') if isinstance(msg, dict) else msg!r}"
+        )
+    if not isinstance(msg.get("car_id"), str):
+        raise ViewerMessageError("car_id must be a string")
+    if msg["type"] == "drive":
+        for k in ("steering", "throttle"):
+            v = msg.get(k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 1:
+                raise ViewerMessageError(f"{k} must be a finite number in [-1, 1]")
+    return msg
+
+
+async def viewer_endpoint(ws: WebSocket) -> None:
+    """Serve one dashboard viewer until it disconnects."""
+    hub: CarHub = ws.app.state.hub
+    await ws.accept()
+    try:
+        ws.app.state.tokens.check_operator(ws.query_params.get("token"))
+    except AuthError as exc:
+        log.warning("viewer socket refused: %s", exc)
+        await ws.close(wire.CLOSE_AUTH, str(exc))
+        return
+    viewer = Viewer(ws, ws.app.state.settings.viewer_telemetry_hz)
+    viewer.offer_cars(hub.cars_message())
+    hub.viewers.add(viewer)
+    sender = asyncio.create_task(viewer.run_sender())
+    try:
+        while True:
+            text = await ws.receive_text()
+            try:
+                msg = parse_viewer_message(text)
+            except ViewerMessageError as exc:
+                log.warning("viewer message refused: %s", exc)
+                continue  # a dashboard bug must not cut the operator off the e-stop
+            if msg["type"] == "drive":
+                hub.drive(msg["car_id"], float(msg["steering"]), float(msg["throttle"]))
+            else:
+                with contextlib.suppress(CarNotConnected):
+                    hub.post_command(msg["car_id"], wire.EStop())
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.viewers.discard(viewer)
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender

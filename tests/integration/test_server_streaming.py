@@ -1,0 +1,133 @@
+"""A car streams into a real server: recording reads back byte-identical, commands round-trip, viewers."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import cv2
+import httpx
+import numpy as np
+from websockets.asyncio.client import connect
+
+from car_agent.recording import SessionReader
+from server.car_client import WireCar
+from tests.integration.conftest import LiveServer
+
+
+def _jpegs(n: int) -> list[bytes]:
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(n):
+        img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        ok, buf = cv2.imencode(".jpg", img)
+        assert ok
+        out.append(buf.tobytes())
+    return out
+
+
+def test_session_records_frames_byte_identical(live_server: LiveServer) -> None:
+    jpegs = _jpegs(40)
+    h = live_server.headers
+
+    async def run() -> str:
+        async with WireCar(live_server.car_url("car-a"), "car-a") as car:
+            await car.send_frame(0, jpegs[0])  # before recording: acked, not stored
+            await car.wait_acked(0)
+            async with httpx.AsyncClient(base_url=live_server.base_url, headers=h) as client:
+                r = await client.post("/api/sessions", json={"car_id": "car-a"})
+                assert r.status_code == 201, r.text
+                sid = r.json()["session_id"]
+                rec_cmd = await car.wait_command("record")
+                assert rec_cmd.command == rec_cmd.command.model_copy(update={"on": True, "session_id": sid})
+                for i, jpeg in enumerate(jpegs):
+                    await car.send_frame(i + 1, jpeg, steering=0.01 * i, label=-0.5, pose=(1, 2, 3))
+                await car.send_frame(5, jpegs[4])  # a replayed duplicate: acked, not stored twice
+                await car.wait_acked(len(jpegs))
+                cars = (await client.get("/api/cars")).json()
+                assert cars[0]["recording"] == {"session_id": sid, "frames": 40}
+                r = await client.post(f"/api/sessions/{sid}/stop")
+                assert r.status_code == 200 and r.json()["frame_count"] == 40
+            return str(sid)
+
+    sid = asyncio.run(run())
+    with httpx.Client(base_url=live_server.base_url, headers=h) as client:
+        meta = client.get(f"/api/sessions/{sid}").json()
+        assert meta["status"] == "stopped" and meta["car_id"] == "car-a" and meta["mode"] == "user"
+        assert meta["throttle"] == 0.3 and meta["duration_s"] > 0
+        page = client.get(f"/api/sessions/{sid}/frames", params={"offset": 10, "limit": 5}).json()
+        assert page["total"] == 40 and [f["seq"] for f in page["frames"]] == [11, 12, 13, 14, 15]
+        assert page["frames"][0]["steering"] == 0.1 and page["frames"][0]["pose"] == [1, 2, 3]
+        r = client.get(f"/api/sessions/{sid}/frames/7.jpg")
+        assert r.headers["content-type"] == "image/jpeg" and r.content == jpegs[7]
+        assert client.get(f"/api/sessions/{sid}/frames/40.jpg").status_code == 404
+    with SessionReader(live_server.data_dir / "sessions" / sid) as reader:
+        assert [f.jpeg for f in reader] == jpegs
+        assert [f.seq for f in reader] == list(range(1, 41))
+
+
+def test_commands_round_trip_with_acks(live_server: LiveServer) -> None:
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url("car-b"), "car-b") as car,
+            httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as client,
+        ):
+            await asyncio.sleep(0.05)
+            r = await client.post("/api/cars/car-b/commands", json={"kind": "set_mode", "mode": "teacher"})
+            assert r.json()["status"] == "acked", r.text
+            r = await client.post("/api/cars/car-b/commands", json={"kind": "set_throttle", "throttle": 0.45})
+            assert r.json()["status"] == "acked"
+            car_view = (await client.get("/api/cars/car-b")).json()
+            assert car_view["mode"] == "teacher" and car_view["throttle"] == 0.45 and car_view["connected"]
+            r = await client.post("/api/cars/car-b/estop")
+            assert r.json()["status"] == "acked"
+            assert (await client.get("/api/cars/car-b")).json()["estopped"] is True
+            # invalid bodies are refused before reaching the car
+            r = await client.post("/api/cars/car-b/commands", json={"kind": "set_throttle", "throttle": 3})
+            assert r.status_code == 422
+            r = await client.post("/api/cars/car-b/commands", json={"kind": "fly"})
+            assert r.status_code == 422
+            # a car that does not answer: timeout, reported as such
+            car.auto_ack = False
+            t0 = time.monotonic()
+            r = await client.post("/api/cars/car-b/commands", json={"kind": "arm"})
+            assert r.json()["status"] == "timeout" and time.monotonic() - t0 < 5
+            assert (await client.post("/api/cars/nope/estop")).status_code == 409
+            assert car.heartbeats >= 10  # ~10 Hz over the ~2 s above
+
+    asyncio.run(run())
+
+
+def test_viewer_gets_cars_frames_and_drives(live_server: LiveServer) -> None:
+    jpeg = _jpegs(1)[0]
+
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url("car-c"), "car-c") as car,
+            connect(live_server.viewer_url(), compression=None) as viewer,
+        ):
+            first = json.loads(await viewer.recv())
+            assert first["type"] == "cars" and first["cars"][0]["car_id"] == "car-c"
+            await car.send_frame(1, jpeg, steering=0.25)
+            got_frame = got_telemetry = False
+            async with asyncio.timeout(5):
+                while not (got_frame and got_telemetry):
+                    msg = await viewer.recv()
+                    if isinstance(msg, bytes):
+                        n = int.from_bytes(msg[:4], "big")
+                        head = json.loads(msg[4 : 4 + n])
+                        assert head["type"] == "frame" and head["car_id"] == "car-c"
+                        assert head["seq"] == 1 and head["steering"] == 0.25
+                        assert msg[4 + n :] == jpeg
+                        got_frame = True
+                    elif json.loads(msg)["type"] == "telemetry":
+                        got_telemetry = True
+            drive = {"type": "drive", "car_id": "car-c", "steering": 0.5, "throttle": 0.2}
+            await viewer.send(json.dumps(drive))
+            await viewer.send(json.dumps({**drive, "steering": float("nan")}))
+            await viewer.send(json.dumps({"type": "estop", "car_id": "car-c"}))
+            await car.wait_command("estop")
+            assert [(d.steering, d.throttle) for d in car.drives] == [(0.5, 0.2)]
+
+    asyncio.run(run())
