@@ -1,0 +1,214 @@
+"""Off-policy evaluation (MAE by speed, the paper's table layout) and the OOD study over run groups.
+
+A *group* is a folder of cross-validation runs (``fold-0`` .. ``fold-4``, as `drivelab train --folds all`
+writes them) or a single run folder. Each run's card names its training data, dataset settings, split
+and speed label, so the validation fold can be rebuilt; novel-speed data are given per speed label.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from trainer.datasets import DatasetConfig, FrameDataset, build_dataset
+from trainer.errors import EvaluationError
+from trainer.models import Conv3DNet
+from trainer.ood import ood_for_model
+from trainer.reports import Table, plot_distance_histograms
+from trainer.runs import RunSpec, load_run, open_sources, prepare_data
+from trainer.sources import open_source
+
+ARCH_LABELS = {"linear": "single frame", "conv3d": "multi-frame"}
+
+
+@dataclass(frozen=True)
+class Group:
+    """The runs of one model type trained on one speed."""
+
+    name: str
+    architecture: str
+    speed: str
+    runs: list[Path]
+    specs: list[RunSpec]
+
+
+def load_group(path: str | Path) -> Group:
+    """A folder of fold runs, or one run folder; all runs must share architecture and speed label."""
+    p = Path(path)
+    runs = (
+        [p] if (p / "card.json").is_file() else sorted(d for d in p.iterdir() if (d / "card.json").is_file())
+    )
+    if not runs:
+        raise EvaluationError(f"{p}: no run folders (card.json) found")
+    specs = [RunSpec.from_json(load_run(r)[0]["config"]) for r in runs]
+    archs, speeds = {s.architecture for s in specs}, {s.speed for s in specs}
+    if len(archs) != 1 or len(speeds) != 1 or None in speeds:
+        raise EvaluationError(f"{p}: runs must share one architecture and a speed label (train with --speed)")
+    return Group(specs[0].name or p.name, archs.pop(), str(speeds.pop()), runs, specs)
+
+
+def _dataset(paths: Sequence[str], config: DatasetConfig, label_field: str) -> FrameDataset:
+    sources = [open_source(x, label_field) for x in paths]  # type: ignore[arg-type]
+    try:
+        return build_dataset(sources, config)
+    finally:
+        for s in sources:
+            s.close()
+
+
+def mae(model: nn.Module, ds: FrameDataset, idx: np.ndarray) -> float:
+    """Mean absolute error of a model (eval mode, fp32) on samples idx."""
+    model.eval()
+    total = 0.0
+    with torch.no_grad():
+        for start in range(0, len(idx), 256):
+            x, y = ds.batch(torch.from_numpy(idx[start : start + 256]))
+            total += float((model(x) - y).abs().sum())
+    return total / len(idx)
+
+
+def offpolicy_table(groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]]) -> Table:
+    """MAE on same-speed validation folds and on whole novel-speed data sets, mean across fold models."""
+    rows: list[dict[str, Any]] = []
+    for arch in dict.fromkeys(g.architecture for g in groups):
+        known: list[float] = []
+        novel: list[float] = []
+        for g in (g for g in groups if g.architecture == arch):
+            label = f"{g.speed} {ARCH_LABELS.get(arch, arch)}"
+            fold_maes = [float(load_run(r)[0]["metrics"]["val_mae"]) for r in g.runs]
+            rows.append(
+                {
+                    "model type": label,
+                    "validation data speed": g.speed,
+                    "folds": len(fold_maes),
+                    "mean absolute error": float(np.mean(fold_maes)),
+                    "per fold": fold_maes,
+                }
+            )
+            known.append(float(np.mean(fold_maes)))
+            for speed, paths in data_by_speed.items():
+                if speed == g.speed:
+                    continue
+                spec = g.specs[0]
+                ds = _dataset(paths, spec.dataset, spec.label_field)
+                idx = np.arange(len(ds))
+                per = [mae(load_run(r)[1], ds, idx) for r in g.runs]
+                rows.append(
+                    {
+                        "model type": label,
+                        "validation data speed": speed,
+                        "folds": len(per),
+                        "mean absolute error": float(np.mean(per)),
+                        "per fold": per,
+                    }
+                )
+                novel.append(float(np.mean(per)))
+        rows.append(
+            {
+                "model type": "on average:",
+                "validation data speed": "known",
+                "mean absolute error": float(np.mean(known)),
+            }
+        )
+        if novel:
+            rows.append(
+                {
+                    "model type": "",
+                    "validation data speed": "novel",
+                    "mean absolute error": float(np.mean(novel)),
+                }
+            )
+    return Table(
+        "Off-policy evaluation (MAE)",
+        ["model type", "validation data speed", "folds", "mean absolute error"],
+        rows,
+    )
+
+
+def ood_study(
+    groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]], plot_dir: str | Path | None = None
+) -> tuple[Table, Table, Table]:
+    """(per-fold results, mean distances as in the paper's table, AUROC per metric and point)."""
+    per_fold: list[dict[str, Any]] = []
+    panels = []
+    for g in groups:
+        if g.architecture != "conv3d":
+            raise EvaluationError(f"{g.name}: the OOD analysis is for multi-frame (conv3d) models")
+        novel_paths = [p for s, ps in data_by_speed.items() if s != g.speed for p in ps]
+        if not novel_paths:
+            raise EvaluationError(f"{g.name}: give novel-speed data (a speed other than {g.speed!r})")
+        novel = _dataset(novel_paths, g.specs[0].dataset, g.specs[0].label_field)
+        for fold, (run, spec) in enumerate(zip(g.runs, g.specs, strict=True)):
+            _, model = load_run(run)
+            if not isinstance(model, Conv3DNet):
+                raise EvaluationError(f"{run}: not a multi-frame model")
+            sources = open_sources(spec)
+            try:
+                ds, split = prepare_data(spec, sources)
+            finally:
+                for s in sources:
+                    s.close()
+            results = ood_for_model(model, (ds, split.train), (ds, split.val), (novel, np.arange(len(novel))))
+            for r in results:
+                per_fold.append(
+                    {
+                        "training data": g.speed,
+                        "group": g.name,
+                        "fold": fold,
+                        "metric": r.metric,
+                        "point": r.point,
+                        "same speed": float(r.same.mean()),
+                        "novel speed": float(r.novel.mean()),
+                        "auroc": r.auroc,
+                    }
+                )
+                if fold == 0:
+                    panels.append((f"{g.name} {r.metric} {r.point} (AUROC {r.auroc:.2f})", r.same, r.novel))
+    if plot_dir is not None:
+        Path(plot_dir).mkdir(parents=True, exist_ok=True)
+        plot_distance_histograms(Path(plot_dir) / "ood_distances.png", panels)
+    distances, aurocs = [], []
+    for speed in dict.fromkeys(r["training data"] for r in per_fold):
+        for metric in ("euclidean", "cosine"):
+            sel = [r for r in per_fold if r["training data"] == speed and r["metric"] == metric]
+            distances.append(
+                {
+                    "training data": speed,
+                    "metric": metric,
+                    "same speed": float(np.mean([r["same speed"] for r in sel])),
+                    "novel speed": float(np.mean([r["novel speed"] for r in sel])),
+                }
+            )
+            for point in ("dense", "batchnorm", "relu"):
+                a = [r["auroc"] for r in sel if r["point"] == point]
+                aurocs.append(
+                    {
+                        "training data": speed,
+                        "metric": metric,
+                        "point": point,
+                        "folds": len(a),
+                        "mean AUROC": float(np.mean(a)),
+                        "min": float(np.min(a)),
+                        "max": float(np.max(a)),
+                    }
+                )
+    cols = ["training data", "group", "fold", "metric", "point", "same speed", "novel speed", "auroc"]
+    return (
+        Table("OOD per fold", cols, per_fold),
+        Table(
+            "Mean 5-NN distance to the reference activations",
+            ["training data", "metric", "same speed", "novel speed"],
+            distances,
+        ),
+        Table(
+            "AUROC, same vs novel speed",
+            ["training data", "metric", "point", "folds", "mean AUROC", "min", "max"],
+            aurocs,
+        ),
+    )

@@ -1,0 +1,209 @@
+"""The training loop: MSE, AdamW, batch 128, early stopping (patience 5, best weights back), <= 100 epochs.
+
+On CPU it trains under bf16 autocast with channels-last weights where the CPU has native bf16
+(AVX512-BF16/AMX, checked through oneDNN), else fp32; on CUDA it uses bf16 autocast where supported.
+Inputs come from a `FrameDataset` whose frames were decoded once, so an epoch only gathers uint8 rows.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from trainer.datasets import FrameDataset
+
+Precision = Literal["auto", "bf16", "fp32"]
+EpochCallback = Callable[[dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings; the defaults are the paper's (Donkey's) and are stored in every card."""
+
+    batch_size: int = 128
+    max_epochs: int = 100
+    patience: int = 5
+    learning_rate: float = 1e-3  # AdamW defaults
+    weight_decay: float = 1e-2
+    seed: int = 0
+    device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
+    precision: Precision = "auto"
+    channels_last: bool = True
+    threads: int | None = None  # torch intra-op threads; None = torch's default
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """Whether bf16 autocast runs natively (not emulated) on this device."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_precision(precision: Precision, device: torch.device) -> Literal["bf16", "fp32"]:
+    if precision == "auto":
+        return "bf16" if bf16_supported(device) else "fp32"
+    return precision
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced (the model holds the best weights)."""
+
+    model: nn.Module
+    epochs: list[int] = field(default_factory=list)
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    best_epoch: int = 0
+    best_val_loss: float = math.inf
+    stopped_early: bool = False
+    samples_per_s: float = 0.0  # median over epochs, training steps only
+    precision: str = "fp32"
+    device: str = "cpu"
+
+    def curves(self) -> dict[str, list[float] | list[int]]:
+        return {"epoch": self.epochs, "train_loss": self.train_loss, "val_loss": self.val_loss}
+
+
+def prepare_model(model: nn.Module, device: torch.device, channels_last: bool) -> nn.Module:
+    """Move to device; channels-last weights for the convolutions when asked."""
+    model = model.to(device)
+    if channels_last:
+        conv3d = any(isinstance(m, nn.Conv3d) for m in model.modules())
+        fmt = torch.channels_last_3d if conv3d else torch.channels_last
+        model = model.to(memory_format=fmt)  # type: ignore[call-overload]
+    return model
+
+
+def _autocast(device: torch.device, precision: str) -> torch.autocast:
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def evaluate_loss(
+    model: nn.Module,
+    ds: FrameDataset,
+    idx: np.ndarray,
+    *,
+    batch_size: int,
+    device: torch.device,
+    precision: str,
+) -> tuple[float, float]:
+    """(MSE, MAE) of the model on samples idx, in eval mode."""
+    model.eval()
+    sq = ab = 0.0
+    with torch.no_grad(), _autocast(device, precision):
+        for start in range(0, len(idx), batch_size):
+            x, y = ds.batch(torch.from_numpy(idx[start : start + batch_size]))
+            err = model(x.to(device)).float() - y.to(device)
+            sq += float(err.square().sum())
+            ab += float(err.abs().sum())
+    return sq / len(idx), ab / len(idx)
+
+
+def train(
+    model: nn.Module,
+    ds: FrameDataset,
+    train_idx: np.ndarray,
+    val_idx: np.ndarray,
+    config: TrainConfig,
+    *,
+    on_epoch: EpochCallback | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Fit `model` on train_idx, early-stopping on val_idx; returns the result with best weights restored."""
+    from tqdm import tqdm
+
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = resolve_device(config.device)
+    precision = resolve_precision(config.precision, device)
+    model = prepare_model(model, device, config.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    gen = torch.Generator().manual_seed(config.seed)
+    result = TrainResult(model=model, precision=precision, device=str(device))
+    best_state = copy.deepcopy(model.state_dict())
+    rates: list[float] = []
+    since_best = 0
+    started = time.perf_counter()
+    train_t = torch.from_numpy(train_idx)
+    for epoch in range(1, config.max_epochs + 1):
+        model.train()
+        order = train_t[torch.randperm(len(train_t), generator=gen)]
+        total, seen = 0.0, 0
+        t0 = time.perf_counter()
+        bar = tqdm(
+            range(0, len(order), config.batch_size),
+            desc=f"epoch {epoch}/{config.max_epochs}",
+            unit="batch",
+            leave=False,
+            disable=not progress,
+        )
+        for start in bar:
+            x, y = ds.batch(order[start : start + config.batch_size])
+            x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+            with _autocast(device, precision):
+                loss = nn.functional.mse_loss(model(x).float(), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(y)
+            seen += len(y)
+            bar.set_postfix(train_loss=f"{total / seen:.4f}", val_loss=f"{result.best_val_loss:.4f}")
+        rates.append(seen / (time.perf_counter() - t0))
+        val_loss, val_mae = evaluate_loss(
+            model, ds, val_idx, batch_size=256, device=device, precision=precision
+        )
+        result.epochs.append(epoch)
+        result.train_loss.append(total / seen)
+        result.val_loss.append(val_loss)
+        if val_loss < result.best_val_loss:
+            result.best_val_loss, result.best_epoch, since_best = val_loss, epoch, 0
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            since_best += 1
+        elapsed = time.perf_counter() - started
+        if on_epoch is not None:
+            on_epoch(
+                {
+                    "epoch": epoch,
+                    "max_epochs": config.max_epochs,
+                    "train_loss": total / seen,
+                    "val_loss": val_loss,
+                    "val_mae": val_mae,
+                    "best_val_loss": result.best_val_loss,
+                    "best_epoch": result.best_epoch,
+                    "samples_per_s": rates[-1],
+                    "elapsed_s": elapsed,
+                    "eta_s": elapsed / epoch * (config.max_epochs - epoch),
+                    "eta_if_no_improvement_s": elapsed / epoch * (config.patience - since_best),
+                }
+            )
+        if progress:
+            tqdm.write(
+                f"epoch {epoch}: train_loss {total / seen:.5f}  val_loss {val_loss:.5f}  "
+                f"{rates[-1]:.0f} samples/s"
+            )
+        if since_best >= config.patience:
+            result.stopped_early = True
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    result.samples_per_s = float(np.median(rates))
+    return result

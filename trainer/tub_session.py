@@ -1,0 +1,145 @@
+"""Donkey tub v2 <-> recorded session: import a tub as a session, export a session as a tub.
+
+Mapping (tub -> session): ``_session_id`` -> segment, ``_index`` -> seq, ``_timestamp_ms`` -> wall and
+capture time (Donkey stamps after inference, so this is the best a tub offers), ``user/angle`` ->
+steering, ``user/throttle`` -> throttle, ``user/mode`` -> mode, ``pilot/angle``/``pilot/throttle`` ->
+pilot outputs, ``deleted_indexes`` -> deletion marks, tub sessions and user metadata -> session notes.
+Exported tubs carry extra ``drivelab/*`` inputs (segment, seq, capture time, label) so that an exported
+session re-imports identically; donkeycar ignores inputs its models do not use.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from car_agent.recording import SessionMeta, SessionReader, SessionWriter, mark_deleted
+from trainer.errors import TubError
+from trainer.tub import (
+    ANGLE_KEY,
+    IMAGE_KEY,
+    MODE_KEY,
+    SESSION_ID_RE,
+    THROTTLE_KEY,
+    TubLayout,
+    TubRow,
+    read_tub,
+    write_tub,
+)
+
+# Extra inputs of exported tubs, in manifest order, with their donkey types.
+EXTRA_INPUTS = {
+    MODE_KEY: "str",
+    "pilot/angle": "float",
+    "pilot/throttle": "float",
+    "drivelab/segment": "str",
+    "drivelab/seq": "int",
+    "drivelab/capture_time": "float",
+    "drivelab/label": "float",
+}
+
+
+@dataclass(frozen=True)
+class ImportReport:
+    """What a tub import wrote."""
+
+    session_path: Path
+    records: int
+    deleted: list[int]
+    sessions: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "session_path": str(self.session_path),
+            "records": self.records,
+            "deleted": self.deleted,
+            "sessions": self.sessions,
+        }
+
+
+def _opt(values: dict[str, Any], key: str) -> float | None:
+    v = values.get(key)
+    return None if v is None else float(v)
+
+
+def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = "donkey") -> ImportReport:
+    """Write the tub as a new session at `session_path` (deletions kept as marks); raises TubError."""
+    tub = read_tub(tub_path)
+    created = tub.manifest_metadata.get("created_at")
+    meta = SessionMeta(
+        session_id=Path(session_path).name,
+        car_id=car_id,
+        created_at=float(created) if isinstance(created, (int, float)) else time.time(),
+        source="tub-import",
+        notes={
+            "tub": {"path": str(Path(tub_path).resolve()), "metadata": tub.metadata, "sessions": tub.sessions}
+        },
+    )
+    with SessionWriter.create(session_path, meta) as writer:
+        for r in tub.records:
+            v = r.values
+            wall = r.timestamp_ms / 1000.0
+            capture = v.get("drivelab/capture_time")
+            writer.append(
+                segment=str(v.get("drivelab/segment", r.session_id)),
+                seq=int(v.get("drivelab/seq", r.index)),
+                capture_time=float(capture) if capture is not None else wall,
+                wall_time=wall,
+                steering=float(v[ANGLE_KEY]),
+                throttle=float(v[THROTTLE_KEY]),
+                mode=str(v.get(MODE_KEY, "user")),
+                jpeg=tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b"",
+                pilot_steering=_opt(v, "pilot/angle"),
+                pilot_throttle=_opt(v, "pilot/throttle"),
+                label=_opt(v, "drivelab/label"),
+            )
+    if tub.deleted:
+        mark_deleted(session_path, tub.deleted)
+    return ImportReport(Path(session_path), len(tub.records), sorted(tub.deleted), tub.sessions)
+
+
+def _session_ids(segments: list[str], created_at: float) -> dict[str, str]:
+    """Keep Donkey-style segment names; otherwise number the segments 'YY-MM-DD_N' in order of appearance."""
+    if all(SESSION_ID_RE.match(s) for s in segments):
+        return {s: s for s in segments}
+    date = time.strftime("%y-%m-%d", time.localtime(created_at))
+    return {s: f"{date}_{n}" for n, s in enumerate(segments)}
+
+
+def export_session(session_path: str | Path, tub_path: str | Path, *, max_len: int = 1000) -> Path:
+    """Write a session as a Donkey tub v2 folder (deletion marks -> deleted_indexes); returns its path."""
+    with SessionReader(session_path) as reader:
+        records = list(reader)
+        meta, deleted = reader.meta, sorted(reader.deleted)
+    if any(not r.jpeg for r in records if r.index not in reader.deleted):
+        raise TubError(f"{session_path}: a kept frame has no image, so it cannot be exported")
+    ids = _session_ids(list(dict.fromkeys(r.segment for r in records)), meta.created_at)
+    rows = [
+        TubRow(
+            session_id=ids[r.segment],
+            timestamp_ms=round(r.wall_time * 1000),
+            values={
+                ANGLE_KEY: r.steering,
+                THROTTLE_KEY: r.throttle,
+                MODE_KEY: r.mode,
+                "pilot/angle": r.pilot_steering,
+                "pilot/throttle": r.pilot_throttle,
+                "drivelab/segment": r.segment,
+                "drivelab/seq": r.seq,
+                "drivelab/capture_time": r.capture_time,
+                "drivelab/label": r.label,
+            },
+            jpeg=r.jpeg,
+        )
+        for r in records
+    ]
+    inputs = [IMAGE_KEY, ANGLE_KEY, THROTTLE_KEY, *EXTRA_INPUTS]
+    types = ["image_array", "float", "float", *EXTRA_INPUTS.values()]
+    tub_notes = meta.notes.get("tub", {}) if isinstance(meta.notes.get("tub"), dict) else {}
+    metadata = dict(tub_notes.get("metadata", {}))
+    layout = TubLayout(
+        inputs=inputs, types=types, metadata=metadata, max_len=max_len, created_at=meta.created_at
+    )
+    return write_tub(tub_path, rows, layout, deleted)
