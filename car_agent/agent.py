@@ -1,0 +1,326 @@
+"""The car process: backend + pilots + drive loop + link, and the server's commands.
+
+    camera -> ModePilot (user | teacher | pilot_steering | pilot) -> GuardedBackend -> actuators
+                                   \\-> frame sink -> FrameStreamer -> Spool -> Link -> server
+
+Every command from the server is answered with an ack carrying the car's state. E-stop acts at once from
+the link thread (it does not wait for the drive loop); the watchdog in `GuardedBackend` stops the car when
+the server's heartbeat goes missing or the drive loop stalls, and the car stays stopped until re-armed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from car_agent import __version__, wire
+from car_agent.backends.guard import GuardedBackend, GuardError
+from car_agent.core import CarBackend, Clock, Observation, Pilot, RealClock
+from car_agent.drive import DelayConfig, DriveLoop, LoopStats, StepRecord
+from car_agent.link import Link, LinkConfig
+from car_agent.pilots.modes import ModePilot, ModePilotError
+from car_agent.pilots.onnx import ModelLoadError, OnnxPilot, load_model_from_url
+from car_agent.pilots.remote import RemoteUserPilot
+from car_agent.spool import FrameStreamer, OutgoingFrame, Spool
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything the car process is started with (the CLI builds it from flags)."""
+
+    car_id: str
+    backend: str  # "sim" | "donkey" | a test backend's name
+    hz: float = 20.0
+    mode: wire.Mode = "user"
+    throttle: float = 0.3  # the operator's constant throttle
+    armed_at_start: bool = False  # arm as soon as the first heartbeat arrives (the simulated car)
+    heartbeat_timeout_s: float = 0.5
+    stall_timeout_s: float = 0.5
+    user_timeout_s: float = 0.5
+    jpeg_quality: int = 90
+    spool_frames: int = 2400  # two minutes at 20 Hz
+    spool_bytes: int = 64 * 1024 * 1024
+    frame_queue: int = 64
+
+
+class CarAgent:
+    """One car: run() drives until stopped; the link thread calls handle() for each server message."""
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        backend: CarBackend,
+        link: LinkConfig,
+        *,
+        teacher: Pilot | None = None,
+        label_from_teacher: bool = False,
+        events: Callable[[], Sequence[Any]] | None = None,
+        pose: Callable[[Observation], tuple[float, float, float] | None] | None = None,
+        clock: Clock | None = None,
+        model_loader: Callable[[wire.LoadModel], OnnxPilot] | None = None,
+    ) -> None:
+        self.config = config
+        self.boot_id = uuid.uuid4().hex[:16]
+        self.clock = clock or RealClock()
+        self.remote = RemoteUserPilot(config.user_timeout_s)
+        self.pilot = ModePilot(
+            self.remote, teacher=teacher, label_from_teacher=label_from_teacher, mode=config.mode
+        )
+        self.pilot.throttle = config.throttle
+        self.spool = Spool(config.spool_frames, config.spool_bytes)
+        self.link = Link(
+            link,
+            self.spool,
+            car_id=config.car_id,
+            boot_id=self.boot_id,
+            hello=self._hello,
+            on_message=self.handle,
+            on_state=self._on_link_state,
+        )
+        self.guard = GuardedBackend(
+            backend,
+            heartbeat=lambda: self.link.last_heartbeat,
+            heartbeat_timeout_s=config.heartbeat_timeout_s,
+            stall_timeout_s=config.stall_timeout_s,
+            expected_cycle_s=self._expected_cycle_s,
+            on_trip=self._on_trip,
+        )
+        self.streamer = FrameStreamer(
+            self.spool,
+            on_spooled=self.link.notify_frames,
+            jpeg_quality=config.jpeg_quality,
+            max_queued=config.frame_queue,
+        )
+        self.loop = DriveLoop(
+            self.guard, self.pilot, self.clock, hz=config.hz, sinks=[self._sink], gate=self.guard.allowed
+        )
+        self.recording = False
+        self.session_id: str | None = None
+        self._events = events
+        self._pose = pose
+        self._model_loader = model_loader or (lambda cmd: load_model_from_url(cmd, link.server, link.token))
+        self._loading = threading.Lock()
+        self._arm_on_link = config.armed_at_start
+
+    # ---- state ------------------------------------------------------------------------------------------
+
+    def state(self) -> wire.CarState:
+        """The car's control state as the server sees it."""
+        model = self.pilot.model
+        return wire.CarState(
+            mode=self.pilot.mode,
+            armed=self.guard.armed,
+            estopped=self.guard.estopped,
+            throttle=self.pilot.throttle,
+            steering_trim=self.guard.steering_trim,
+            artificial_delay_ms=self.loop.delay.artificial_delay_s * 1000.0,
+            recording=self.recording,
+            model_id=model.model_id if model is not None else None,
+            link_ok=self.guard.link_ok(),
+            stop_reason=None if self.guard.allowed() else (self.guard.stop_reason or "no link"),
+        )
+
+    def _hello(self, offset: float, rtt: float | None) -> wire.Hello:
+        caps = ["user", "onnx", "artificial_delay", "shadow"] + (["teacher"] if self.pilot.teacher else [])
+        model = self.pilot.model
+        return wire.Hello(
+            protocol_version=wire.PROTOCOL_VERSION,
+            car_id=self.config.car_id,
+            boot_id=self.boot_id,
+            backend=self.config.backend,
+            capabilities=tuple(caps),
+            model_id=model.model_id if model is not None else None,
+            clock_offset_s=offset,
+            clock_rtt_s=rtt,
+            agent_version=__version__,
+            state=self.state(),
+        )
+
+    def _expected_cycle_s(self) -> float:
+        d = self.loop.delay
+        compute = d.nominal_compute_s if d.compute == "nominal" else 0.0
+        return self.loop.period + d.artificial_delay_s + compute
+
+    def _on_link_state(self, connected: bool) -> None:
+        log.info("link %s", "connected" if connected else "lost")
+
+    def _on_trip(self, reason: str) -> None:
+        self.link.send(wire.Event(kind="watchdog", source="car", time=self.clock.now(), detail=reason))
+        self.link.send(wire.StateReport(state=self.state()))
+
+    # ---- server messages (called on the link thread) ----------------------------------------------------
+
+    def handle(self, msg: wire.ServerMessage) -> None:
+        """React to a server message; commands are acked (load_model acks when the model is in or refused)."""
+        if isinstance(msg, wire.Drive):
+            self.remote.update(msg.steering, msg.throttle)
+        elif isinstance(msg, wire.CommandMessage):
+            if isinstance(msg.command, wire.LoadModel):
+                self._start_model_load(msg.id, msg.command)
+                return
+            try:
+                self.execute(msg.command)
+            except (GuardError, ModePilotError, ValueError) as exc:
+                self.link.send(
+                    wire.Ack(command_id=msg.id, ok=False, error=str(exc)[:1000], state=self.state())
+                )
+                return
+            self.link.send(wire.Ack(command_id=msg.id, ok=True, state=self.state()))
+
+    def execute(self, cmd: wire.AnyCommand) -> None:
+        """Apply one command (not load_model); raises GuardError/ModePilotError/ValueError to refuse it."""
+        if isinstance(cmd, wire.EStop):
+            self.guard.estop()
+        elif isinstance(cmd, wire.Arm):
+            self.guard.arm()
+        elif isinstance(cmd, wire.SetMode):
+            self.pilot.set_mode(cmd.mode)
+        elif isinstance(cmd, wire.SetThrottle):
+            self.pilot.throttle = cmd.throttle
+        elif isinstance(cmd, wire.SetTrim):
+            self.guard.steering_trim = cmd.steering_trim
+        elif isinstance(cmd, wire.SetDelay):
+            self.loop.delay = dataclasses.replace(
+                self.loop.delay, artificial_delay_s=cmd.artificial_delay_ms / 1e3
+            )
+        elif isinstance(cmd, wire.SetPilotOptions):
+            self._set_options(cmd)
+        elif isinstance(cmd, wire.Reset):
+            self.pilot.reset()
+            reset = getattr(self.guard.backend, "reset", None)
+            if callable(reset):
+                reset()
+            self.link.send(wire.Event(kind="reset", source="operator", time=self.clock.now()))
+        elif isinstance(cmd, wire.Record):
+            self.recording = cmd.on
+            self.session_id = cmd.session_id if cmd.on else None
+        else:
+            raise ValueError(f"command {cmd.kind} is not handled here")
+
+    def _set_options(self, cmd: wire.SetPilotOptions) -> None:
+        if cmd.shadow is not None:
+            self.pilot.set_shadow(cmd.shadow)
+        changes: dict[str, Any] = {}
+        if cmd.pipelined is not None:
+            changes["pipelined"] = cmd.pipelined
+        if cmd.compute is not None:
+            changes["compute"] = cmd.compute
+        if cmd.nominal_compute_ms is not None:
+            changes["nominal_compute_s"] = cmd.nominal_compute_ms / 1e3
+        if changes:
+            self.loop.delay = dataclasses.replace(self.loop.delay, **changes)
+
+    def _start_model_load(self, command_id: str, cmd: wire.LoadModel) -> None:
+        if not self._loading.acquire(blocking=False):
+            self.link.send(wire.Ack(command_id=command_id, ok=False, error="a model is already loading"))
+            return
+        threading.Thread(
+            target=self._load_model, args=(command_id, cmd), name="car-model-load", daemon=True
+        ).start()
+
+    def _load_model(self, command_id: str, cmd: wire.LoadModel) -> None:
+        try:
+            model = self._model_loader(cmd)
+            self.pilot.swap_model(model)
+        except (ModelLoadError, ModePilotError) as exc:
+            log.error("model %s refused: %s (keeping %s)", cmd.model_id, exc, self.pilot.model_name())
+            self.link.send(
+                wire.Ack(command_id=command_id, ok=False, error=str(exc)[:1000], state=self.state())
+            )
+            return
+        finally:
+            self._loading.release()
+        log.info("model %s loaded", cmd.model_id)
+        self.link.send(wire.Ack(command_id=command_id, ok=True, state=self.state()))
+        self.link.send(wire.Event(kind="model", source="car", time=self.clock.now(), detail=cmd.model_id))
+
+    # ---- the drive loop's sink --------------------------------------------------------------------------
+
+    def _sink(self, record: StepRecord) -> None:
+        if self._arm_on_link and self.guard.link_ok():
+            self._arm_on_link = False
+            self.guard.arm()
+            self.link.send(wire.StateReport(state=self.state()))
+        decision = self.pilot.decision_for(record.obs.seq)
+        pose = self._pose(record.obs) if self._pose is not None else None
+        header = wire.FrameHeader(
+            seq=record.obs.seq,
+            capture_time=record.obs.capture_time,
+            steering=record.applied.steering,
+            throttle=record.applied.throttle,
+            pilot_steering=decision.pilot.steering if decision else record.pilot_command.steering,
+            pilot_throttle=decision.pilot.throttle if decision else record.pilot_command.throttle,
+            label=decision.label if decision else None,
+            mode=decision.mode if decision else self.pilot.mode,
+            compute_ms=min(record.compute_s * 1e3, 600_000.0),
+            latency_ms=min(max(record.latency_s * 1e3, 0.0), 600_000.0),
+            speed=_finite_or_none(record.obs.speed),
+            pose=pose,
+        )
+        self.streamer.offer(OutgoingFrame(record.obs.image, header))
+        self._forward_events()
+
+    def _forward_events(self) -> None:
+        if self._events is None:
+            return
+        for ev in self._events():
+            msg = event_from_sim(ev)
+            if msg is not None:
+                self.link.send(msg)
+
+    # ---- lifecycle --------------------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event | None = None, *, max_frames: int | None = None) -> LoopStats:
+        """Connect, drive until `stop` is set (or max_frames), then stop the car and close everything."""
+        self.streamer.start()
+        self.link.start()
+        self.guard.start_watchdog()
+        try:
+            return self.loop.run(stop, max_frames=max_frames)
+        finally:
+            self.guard.close_watchdog()
+            self.guard.stop()
+            self.streamer.close()
+            self.link.close()
+            self.guard.backend.close()
+
+    @property
+    def delay(self) -> DelayConfig:
+        return self.loop.delay
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    if x is None or not (-100.0 <= x <= 100.0):
+        return None
+    return float(x)
+
+
+def event_from_sim(ev: Any) -> wire.Event | None:
+    """A simulator lap/infraction event (anything with `to_dict()`) as a wire Event; None if unknown."""
+    try:
+        d = ev.to_dict() if hasattr(ev, "to_dict") else dict(ev)
+        kind = d.get("type")
+        if kind not in ("lap", "infraction"):
+            return None
+        x, y = d.get("x"), d.get("y")
+        data = {k: d[k] for k in ("progress", "lateral", "kind", "infractions") if d.get(k) is not None}
+        return wire.Event(
+            kind=kind,
+            source=d.get("source", "sim"),
+            time=d["time"],
+            seq=d.get("seq"),
+            lap=d.get("lap"),
+            lap_time_s=d.get("lap_time"),
+            position=(x, y) if x is not None and y is not None else None,
+            data=data,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        log.warning("simulator event not forwarded: %s", exc)
+        return None

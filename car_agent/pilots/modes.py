@@ -1,0 +1,127 @@
+"""The mode switch: which pilot drives (user, teacher, pilot_steering, pilot), and what each frame reports.
+
+`ModePilot` is the drive loop's pilot. It calls the pilot of the current mode, and remembers for each
+frame what the telemetry needs beyond the applied command: the mode, the pilot's own output and the label
+(the teacher's steering in the simulator, or the human's when a model runs in shadow while the user drives).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from car_agent.core import STOP, Command, Observation, Pilot
+from car_agent.pilots.onnx import OnnxPilot
+from car_agent.pilots.remote import RemoteUserPilot
+from car_agent.wire import MODES, Mode
+
+
+class ModePilotError(ValueError):
+    """A mode, option or model the car cannot use right now (no teacher, no model, no throttle output)."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What one frame's telemetry reports besides the applied command."""
+
+    mode: Mode
+    pilot: Command  # the output of the pilot that decided (the model's when it runs in shadow)
+    label: float | None
+
+
+class ModePilot:
+    """Dispatches each frame to the pilot of the current mode; `model` may be swapped between frames."""
+
+    name = "modes"
+
+    def __init__(
+        self,
+        remote: RemoteUserPilot,
+        *,
+        teacher: Pilot | None = None,
+        label_from_teacher: bool = False,
+        mode: Mode = "user",
+        keep_decisions: int = 256,
+    ) -> None:
+        self.remote = remote
+        self.teacher = teacher
+        self.label_from_teacher = label_from_teacher and teacher is not None
+        self.model: OnnxPilot | None = None
+        self.throttle = 0.0  # the operator's constant throttle (pilot_steering)
+        self.shadow = False
+        self.mode: Mode = "user"
+        self.set_mode(mode)
+        self._decisions: OrderedDict[int, Decision] = OrderedDict()
+        self._keep = keep_decisions
+        self._lock = threading.Lock()
+
+    def model_name(self) -> str:
+        return self.model.name if self.model is not None else "no model"
+
+    def set_mode(self, mode: str) -> None:
+        """Switch mode; refuses a mode whose pilot is missing."""
+        if mode not in MODES:
+            raise ModePilotError(f"unknown mode {mode!r}")
+        if mode == "teacher" and self.teacher is None:
+            raise ModePilotError("mode 'teacher' needs the simulator's teacher; this car has none")
+        if mode in ("pilot_steering", "pilot") and self.model is None:
+            raise ModePilotError(f"mode {mode!r} needs a model; load one first")
+        if mode == "pilot" and self.model is not None and not self.model.outputs_throttle:
+            raise ModePilotError(f"model {self.model.model_id} predicts no throttle; use 'pilot_steering'")
+        if mode != self.mode and self.model is not None:
+            self.model.reset()  # frame history from another mode is not this pilot's past
+        self.mode = mode  # type: ignore[assignment]
+
+    def set_shadow(self, on: bool) -> None:
+        if on and self.model is None:
+            raise ModePilotError("shadow mode needs a model; load one first")
+        self.shadow = on
+
+    def swap_model(self, model: OnnxPilot) -> None:
+        """Use `model` from the next frame on; refused if the current mode cannot use it."""
+        if self.mode == "pilot" and not model.outputs_throttle:
+            raise ModePilotError(
+                f"model {model.model_id} predicts no throttle, and the car is in 'pilot' mode"
+            )
+        self.model = model  # one attribute store: the loop sees the old or the new model, never a mix
+
+    def reset(self) -> None:
+        """Forget frame history (after a reset of the car)."""
+        if self.model is not None:
+            self.model.reset()
+
+    def __call__(self, obs: Observation) -> Command:
+        mode, model = self.mode, self.model
+        label: float | None = None
+        teacher_cmd: Command | None = None
+        if self.teacher is not None and (mode == "teacher" or self.label_from_teacher):
+            teacher_cmd = self.teacher(obs).clamped()
+            label = teacher_cmd.steering
+        if mode == "user":
+            cmd = self.remote(obs)
+            reported = cmd
+            if self.shadow and model is not None:
+                reported = model(obs).clamped()
+                label = cmd.steering
+        elif mode == "teacher":
+            cmd = teacher_cmd if teacher_cmd is not None else STOP
+            reported = cmd
+        elif mode == "pilot_steering" and model is not None:
+            cmd = Command(model(obs).steering, self.throttle).clamped()
+            reported = cmd
+        elif mode == "pilot" and model is not None:
+            cmd = model(obs).clamped()
+            reported = cmd
+        else:
+            cmd = reported = STOP
+        with self._lock:
+            self._decisions[obs.seq] = Decision(mode, reported, label)
+            while len(self._decisions) > self._keep:
+                self._decisions.popitem(last=False)
+        return cmd
+
+    def decision_for(self, seq: int) -> Decision | None:
+        """What was decided for frame `seq` (once: it is forgotten after this call)."""
+        with self._lock:
+            return self._decisions.pop(seq, None)

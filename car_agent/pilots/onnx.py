@@ -1,0 +1,258 @@
+"""The ONNX model pilot: a model artifact (model.onnx + card.json) run with onnxruntime, and its loading.
+
+card.json's `input` says how a camera frame becomes the model's input:
+
+    {"height": 120, "width": 160,       # the camera frame the model was trained on (resized to this)
+     "crop_top": 60,                    # rows removed from the top; the model sees height - crop_top rows
+     "frames": 1 | 3,                   # the last N frames, oldest first
+     "channel_order": "rgb" | "bgr",
+     "scaling": "unit" | "symmetric" | "raw" | {"scale": a, "offset": b} | {"mean": [...], "std": [...]}}
+
+"unit" is x/255, "symmetric" x/127.5 - 1, "raw" x; {"mean", "std"} apply to x/255 per channel. The model's
+input layout follows from its shape: (1, 3N, H, W) frames stacked on channels, (1, N, 3, H, W), or
+(1, H, W, 3N). `output` lists the outputs ("steering", optionally "throttle") in the order of the model's
+first output vector. Loading checks the sha256, the card against the model's input shape, and warms up;
+anything wrong raises ModelLoadError, and the caller keeps the model it had.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import time
+import urllib.error
+import urllib.request
+import zipfile
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urljoin
+
+import cv2
+import numpy as np
+
+from car_agent import wire
+from car_agent.core import STOP, Command, Observation
+
+MAX_ARTIFACT_BYTES = 256 * 1024 * 1024
+
+
+class ModelLoadError(RuntimeError):
+    """A model artifact that cannot be used: download, checksum, card, shape or warm-up failed."""
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How a frame becomes model input (card.json `input`)."""
+
+    height: int
+    width: int
+    crop_top: int
+    frames: int
+    channel_order: str
+    scale: np.ndarray  # (C,) float32, applied as x * scale + offset
+    offset: np.ndarray
+
+    @classmethod
+    def from_card(cls, raw: Any) -> InputSpec:
+        if not isinstance(raw, dict):
+            raise ModelLoadError("card.json: 'input' must be an object")
+        try:
+            height, width = int(raw["height"]), int(raw["width"])
+            crop_top, frames = int(raw.get("crop_top", 0)), int(raw.get("frames", 1))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelLoadError(
+                f"card.json: input needs integer height, width (crop_top, frames): {exc}"
+            ) from None
+        order = str(raw.get("channel_order", raw.get("channels", "rgb"))).lower()
+        if not (8 <= height <= 2000 and 8 <= width <= 2000 and 0 <= crop_top < height and 1 <= frames <= 16):
+            raise ModelLoadError(
+                f"card.json: bad input size {height}x{width}, crop_top {crop_top}, frames {frames}"
+            )
+        if order not in ("rgb", "bgr"):
+            raise ModelLoadError(f"card.json: channel_order must be 'rgb' or 'bgr', got {order!r}")
+        scale, offset = _scaling(raw.get("scaling", "unit"))
+        return cls(height, width, crop_top, frames, order, scale, offset)
+
+    @property
+    def model_height(self) -> int:
+        return self.height - self.crop_top
+
+
+def _scaling(raw: Any) -> tuple[np.ndarray, np.ndarray]:
+    ones = np.ones(3, np.float32)
+    named = {"unit": (1 / 255.0, 0.0), "symmetric": (1 / 127.5, -1.0), "raw": (1.0, 0.0)}
+    if isinstance(raw, str) and raw in named:
+        a, b = named[raw]
+        return ones * a, ones * b
+    if isinstance(raw, dict) and "mean" in raw and "std" in raw:
+        mean = np.asarray(raw["mean"], np.float32).reshape(-1)
+        std = np.asarray(raw["std"], np.float32).reshape(-1)
+        if mean.size != 3 or std.size != 3 or not np.all(std > 0):
+            raise ModelLoadError("card.json: scaling mean/std need 3 values each, std > 0")
+        return (1 / 255.0 / std).astype(np.float32), (-mean / std).astype(np.float32)
+    if isinstance(raw, dict) and "scale" in raw:
+        return ones * float(raw["scale"]), ones * float(raw.get("offset", 0.0))
+    raise ModelLoadError(f"card.json: unknown scaling {raw!r}")
+
+
+class OnnxPilot:
+    """Steering (and throttle) from the last `frames` camera frames through an onnxruntime session."""
+
+    def __init__(self, model_bytes: bytes, card: dict[str, Any], model_id: str) -> None:
+        import onnxruntime as ort  # imported here: a car without a model never pays for it
+
+        self.model_id = model_id
+        self.name = f"onnx:{model_id}"
+        self.card = card
+        self.spec = InputSpec.from_card(card.get("input"))
+        outputs = card.get("output", ["steering"])
+        names = list(outputs) if isinstance(outputs, list) else [k for k, v in dict(outputs).items() if v]
+        if not names or names[0] != "steering":
+            raise ModelLoadError(f"card.json: output must start with 'steering', got {outputs!r}")
+        self.outputs_throttle = len(names) > 1 and names[1] == "throttle"
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
+            raise ModelLoadError(f"onnxruntime cannot load the model: {exc}") from None
+        self._input = self.session.get_inputs()[0]
+        self._layout = self._check_shape(list(self._input.shape))
+        self._history: deque[np.ndarray] = deque(maxlen=self.spec.frames)
+        self._last_seq: int | None = None
+        self.warmup_ms = self._warm_up()
+
+    def _check_shape(self, shape: list[Any]) -> str:
+        s, c = self.spec, 3 * self.spec.frames
+        h, w = s.model_height, s.width
+        dims = [d if isinstance(d, int) else None for d in shape]
+        for layout, want in (
+            ("nchw", [None, c, h, w]),
+            ("nfchw", [None, s.frames, 3, h, w]),
+            ("nhwc", [None, h, w, c]),
+        ):
+            if len(dims) == len(want) and all(
+                b is None or a == b for a, b in zip(dims[1:], want[1:], strict=True)
+            ):
+                return layout
+        raise ModelLoadError(
+            f"model input shape {shape} does not match the card: {s.frames} frame(s) of {h}x{w}x3 "
+            f"(height {s.height} - crop_top {s.crop_top})"
+        )
+
+    def _warm_up(self) -> float:
+        x = self._tensor(
+            [np.zeros((self.spec.model_height, self.spec.width, 3), np.float32)] * self.spec.frames
+        )
+        t0 = time.perf_counter()
+        for _ in range(3):
+            try:
+                out = self.session.run(None, {self._input.name: x})
+            except Exception as exc:
+                raise ModelLoadError(f"model failed on a warm-up input: {exc}") from None
+            vec = np.asarray(out[0], np.float64).reshape(-1)
+            if vec.size < (2 if self.outputs_throttle else 1) or not np.all(np.isfinite(vec)):
+                raise ModelLoadError(f"model gives {vec.size} output value(s) {vec[:4]} on a warm-up input")
+        return (time.perf_counter() - t0) / 3 * 1e3
+
+    def preprocess(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB camera frame -> (h, w, 3) float32 as the model was trained."""
+        s = self.spec
+        if image.shape[:2] != (s.height, s.width):
+            image = cv2.resize(image, (s.width, s.height), interpolation=cv2.INTER_AREA)
+        image = image[s.crop_top :]
+        if s.channel_order == "bgr":
+            image = image[..., ::-1]
+        return image.astype(np.float32) * s.scale + s.offset
+
+    def _tensor(self, frames: list[np.ndarray]) -> np.ndarray:
+        stack = np.stack(frames)  # (F, h, w, 3), oldest first
+        if self._layout == "nchw":
+            x = stack.transpose(0, 3, 1, 2).reshape(1, -1, stack.shape[1], stack.shape[2])
+        elif self._layout == "nfchw":
+            x = stack.transpose(0, 3, 1, 2)[None]
+        else:
+            x = stack.transpose(1, 2, 0, 3).reshape(1, stack.shape[1], stack.shape[2], -1)
+        return np.ascontiguousarray(x, dtype=np.float32)
+
+    def reset(self) -> None:
+        """Forget the frame history."""
+        self._history.clear()
+        self._last_seq = None
+
+    def __call__(self, obs: Observation) -> Command:
+        if self._last_seq is not None and obs.seq != self._last_seq + 1:
+            self._history.clear()  # a gap: the window must be consecutive frames, as in training
+        self._last_seq = obs.seq
+        self._history.append(self.preprocess(obs.image))
+        if len(self._history) < self.spec.frames:
+            return STOP  # the first frames of a multi-frame model: not enough past yet
+        out = np.asarray(self.session.run(None, {self._input.name: self._tensor(list(self._history))})[0])
+        vec = out.reshape(-1)
+        throttle = float(vec[1]) if self.outputs_throttle else 0.0
+        return Command(float(vec[0]), throttle)
+
+
+def _read_artifact(data: bytes) -> tuple[bytes, dict[str, Any]]:
+    """(model.onnx bytes, card) from a zip of the artifact folder (files at the top or in one folder)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            names = {Path(n).name: n for n in zf.namelist() if Path(n).name in ("model.onnx", "card.json")}
+            if set(names) != {"model.onnx", "card.json"}:
+                raise ModelLoadError(f"artifact zip lacks model.onnx or card.json (has {zf.namelist()[:8]})")
+            return zf.read(names["model.onnx"]), _parse_card(zf.read(names["card.json"]))
+    except zipfile.BadZipFile as exc:
+        raise ModelLoadError(f"artifact is not a zip: {exc}") from None
+
+
+def _parse_card(raw: bytes) -> dict[str, Any]:
+    try:
+        card = json.loads(raw)
+    except ValueError as exc:
+        raise ModelLoadError(f"card.json is not JSON: {exc}") from None
+    if not isinstance(card, dict):
+        raise ModelLoadError("card.json must hold an object")
+    return card
+
+
+def build_pilot(model_bytes: bytes, card: dict[str, Any], model_id: str, sha256: str | None) -> OnnxPilot:
+    """Check the checksum (the command's and the card's) and build the pilot; raises ModelLoadError."""
+    digest = hashlib.sha256(model_bytes).hexdigest()
+    for where, want in (("command", sha256), ("card.json", card.get("sha256"))):
+        if want is not None and want != digest:
+            raise ModelLoadError(
+                f"model.onnx sha256 {digest[:12]}... does not match the {where}'s {str(want)[:12]}..."
+            )
+    return OnnxPilot(model_bytes, card, model_id)
+
+
+def load_model_dir(path: str | Path, model_id: str | None = None) -> OnnxPilot:
+    """A pilot from an artifact folder or .zip on disk."""
+    p = Path(path)
+    try:
+        if p.is_dir():
+            model, card = (p / "model.onnx").read_bytes(), _parse_card((p / "card.json").read_bytes())
+        else:
+            model, card = _read_artifact(p.read_bytes())
+    except OSError as exc:
+        raise ModelLoadError(f"cannot read model artifact {p}: {exc}") from None
+    return build_pilot(model, card, model_id or str(card.get("model_id") or p.stem), None)
+
+
+def load_model_from_url(cmd: wire.LoadModel, server: str, token: str, timeout_s: float = 30.0) -> OnnxPilot:
+    """Download the artifact zip (relative URLs are on `server`) with the car token, check and warm it up."""
+    url = urljoin(server.rstrip("/") + "/", cmd.url)
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
+            data = resp.read(MAX_ARTIFACT_BYTES + 1)
+    except (urllib.error.URLError, OSError, ValueError) as exc:
+        raise ModelLoadError(f"cannot download model {cmd.model_id} from {url}: {exc}") from None
+    if len(data) > MAX_ARTIFACT_BYTES:
+        raise ModelLoadError(f"model artifact is larger than {MAX_ARTIFACT_BYTES} bytes")
+    model, card = _read_artifact(data)
+    return build_pilot(model, card, cmd.model_id, cmd.sha256)

@@ -1,0 +1,139 @@
+"""The car agent end to end against a protocol-speaking websocket server, with a fake backend."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import pytest
+
+from car_agent import wire
+from car_agent.agent import AgentConfig, CarAgent, event_from_sim
+from car_agent.core import Command, Observation
+from car_agent.link import LinkConfig
+from tests.unit.car.carside import FakeBackend, WireServer
+
+
+class Teacher:
+    name = "teacher"
+
+    def __call__(self, obs: Observation) -> Command:
+        return Command(0.25, 0.35)
+
+
+@contextmanager
+def running(server: WireServer, backend: FakeBackend, **kw: object) -> Iterator[CarAgent]:
+    config = AgentConfig(car_id="car-7", backend="fake", **kw)  # type: ignore[arg-type]
+    link = LinkConfig(server=server.url, token="t", backoff_initial_s=0.05, backoff_max_s=0.2)
+    agent = CarAgent(config, backend, link, teacher=Teacher(), label_from_teacher=True)
+    stop = threading.Event()
+    thread = threading.Thread(target=agent.run, args=(stop,))
+    thread.start()
+    try:
+        server.wait_for(lambda: server.log.hellos, what="hello")
+        yield agent
+    finally:
+        stop.set()
+        thread.join(5.0)
+        assert not thread.is_alive()
+
+
+def test_commands_round_trip_with_acks_and_state() -> None:
+    with WireServer() as server, running(server, FakeBackend()) as agent:
+        hello = server.log.hellos[0]
+        assert (hello.car_id, hello.boot_id, hello.protocol_version) == ("car-7", agent.boot_id, 1)
+        assert "teacher" in hello.capabilities
+        ack = server.command(wire.SetThrottle(throttle=0.4), "c1")
+        assert ack.ok and ack.state is not None and ack.state.throttle == 0.4
+        ack = server.command(wire.SetTrim(steering_trim=-0.05), "c2")
+        assert ack.ok and ack.state is not None and ack.state.steering_trim == -0.05
+        ack = server.command(wire.SetDelay(artificial_delay_ms=100), "c3")
+        assert ack.ok and ack.state is not None and ack.state.artificial_delay_ms == pytest.approx(100)
+        assert agent.loop.delay.artificial_delay_s == pytest.approx(0.1)
+        ack = server.command(wire.SetMode(mode="pilot_steering"), "c4")
+        assert not ack.ok and ack.error is not None and "model" in ack.error
+        ack = server.command(wire.SetMode(mode="teacher"), "c5")
+        assert ack.ok and ack.state is not None and ack.state.mode == "teacher"
+        ack = server.command(wire.Arm(), "c6")
+        assert ack.ok and ack.state is not None and ack.state.armed
+        ack = server.command(wire.EStop(), "c7")
+        assert ack.ok and ack.state is not None and ack.state.estopped and not ack.state.armed
+        ack = server.command(wire.Record(on=True, session_id="s1"), "c8")
+        assert ack.ok and ack.state is not None and ack.state.recording
+        ack = server.command(wire.Reset(), "c9")
+        assert ack.ok and agent.guard.backend.resets == 1  # type: ignore[attr-defined]
+        ack = server.command(wire.SetPilotOptions(pipelined=True, compute="nominal"), "c10")
+        assert ack.ok and agent.loop.delay.pipelined and agent.loop.delay.compute == "nominal"
+        ack = server.command(wire.SetPilotOptions(shadow=True), "c11")
+        assert not ack.ok  # no model to run in shadow
+
+
+def test_frames_carry_teacher_label_latency_and_mode() -> None:
+    backend = FakeBackend()
+    with WireServer() as server, running(server, backend, mode="teacher", armed_at_start=True):
+        server.wait_for(lambda: len(server.log.frames) >= 10 or None, what="10 frames")
+        frames = list(server.log.frames)
+        h = frames[-1].header
+        assert h.mode == "teacher" and h.label == 0.25 and h.pilot_steering == 0.25
+        assert (h.steering, h.throttle) == (0.25, 0.35)  # armed: the teacher's command was applied
+        assert h.latency_ms is not None and 0.0 <= h.latency_ms < 50.0
+        assert h.speed == 0.5
+        seqs = [f.header.seq for f in frames]
+        assert seqs == sorted(set(seqs))
+        gaps = [b.header.capture_time - a.header.capture_time for a, b in itertools.pairwise(frames)]
+        assert 0.03 < sorted(gaps)[len(gaps) // 2] < 0.07  # 20 Hz
+
+
+def test_user_pilot_follows_drive_messages_and_centres_when_they_stop() -> None:
+    backend = FakeBackend()
+    with WireServer() as server, running(server, backend, armed_at_start=True, user_timeout_s=0.2):
+        for _ in range(6):
+            server.send(wire.Drive(steering=-0.3, throttle=0.2))
+            time.sleep(0.05)
+        assert backend.last() == Command(-0.3, 0.2)
+        time.sleep(0.35)
+        assert backend.last() == Command(0.0, 0.0)
+
+
+def test_dropped_link_stops_the_car_within_half_a_second_and_needs_re_arming() -> None:
+    backend = FakeBackend()
+    with (
+        WireServer(heartbeat_s=0.05) as server,
+        running(server, backend, mode="teacher", armed_at_start=True),
+    ):
+        server.wait_for(lambda: backend.last() == Command(0.25, 0.35) or None, what="driving")
+        server.refusing.set()
+        t_drop = time.monotonic()
+        server.drop_all()
+        server.wait_for(lambda: backend.last() == Command(0.0, 0.0) or None, timeout=2.0, what="stop")
+        with backend.lock:
+            stop_at = next(t for t, c in backend.applied if t >= t_drop and c == Command(0.0, 0.0))
+        assert stop_at - t_drop <= 0.5
+        server.refusing.clear()
+        server.wait_for(lambda: len(server.log.hellos) >= 2 or None, timeout=5.0, what="reconnect")
+        time.sleep(0.2)
+        assert backend.last() == Command(0.0, 0.0)  # link back, but not re-armed
+        report = next(m for m in server.log.texts if isinstance(m, wire.Event) and m.kind == "watchdog")
+        assert "heartbeat" in report.detail
+        ack = server.command(wire.Arm(), "re-arm")
+        assert ack.ok
+        server.wait_for(lambda: backend.last() == Command(0.25, 0.35) or None, what="driving again")
+
+
+def test_sim_events_become_wire_events() -> None:
+    lap = {
+        "type": "lap",
+        "time": 3.0,
+        "lap": 1,
+        "lap_time": 14.2,
+        "infractions": 0,
+        "x": 0.1,
+        "y": 0.2,
+        "seq": 60,
+    }
+    ev = event_from_sim(lap)
+    assert ev is not None and ev.kind == "lap" and ev.lap_time_s == 14.2 and ev.position == (0.1, 0.2)
+    assert event_from_sim({"type": "mystery"}) is None
