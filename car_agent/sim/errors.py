@@ -1,0 +1,20 @@
+"""Errors of the simulator, as one tree.
+
+SimError
+├── TrackError        a track file or spec is malformed, not closed, or overlaps itself
+└── SimConfigError    a simulator, physics or camera parameter is out of range
+"""
+
+from __future__ import annotations
+
+
+class SimError(Exception):
+    """Base of every error the simulator raises on purpose."""
+
+
+class TrackError(SimError):
+    """A track spec or JSON file is invalid; the message names the file, the field and what is wrong."""
+
+
+class SimConfigError(SimError, ValueError):
+    """A simulator, physics or camera parameter is out of its documented range."""
