@@ -163,7 +163,7 @@ def train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(y)
+            total += float(loss.detach()) * len(y)
             seen += len(y)
             bar.set_postfix(train_loss=f"{total / seen:.4f}", val_loss=f"{result.best_val_loss:.4f}")
         rates.append(seen / (time.perf_counter() - t0))

@@ -1,0 +1,105 @@
+"""Training runs on the donkeycar fixture: artifacts onnxruntime runs and that match PyTorch, early stopping,
+progress lines, and the evaluate / ood commands end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.unit.trainer.trainer_synthetic import FIXTURE_TUB
+from trainer.artifact import read_artifact, sha256_file
+from trainer.export import onnx_session
+from trainer.runs import RunSpec, load_run, open_sources, prepare_data, train_run
+from trainer.splits import SplitConfig
+from trainer.training import TrainConfig
+
+
+def _spec(**kw: object) -> RunSpec:
+    base: dict[str, object] = {
+        "data": (str(FIXTURE_TUB),),
+        "split": SplitConfig(kind="blocks", fold=1),
+        "train": TrainConfig(max_epochs=2, batch_size=16, threads=2),
+    }
+    base.update(kw)
+    return RunSpec(**base)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_two_epoch_run_writes_an_artifact_onnxruntime_matches(tmp_path: Path) -> None:
+    progress = tmp_path / "progress.jsonl"
+    card = train_run(_spec(speed="slow"), tmp_path / "run", progress=False, progress_jsonl=progress)
+    run = tmp_path / "run"
+    assert {p.name for p in run.iterdir()} >= {"card.json", "model.onnx", "weights.pt", "curves.png"}
+    card2, onnx_bytes = read_artifact(run)
+    assert onnx_bytes == (run / "model.onnx").read_bytes()
+    assert card2 == card and card["onnx"]["sha256"] == sha256_file(run / "model.onnx")
+    assert (
+        card["input"]["height"] == 120 and card["input"]["layout"] == "NHWC" and card["parameters"] == 816_977
+    )
+    assert card["split"]["kind"] == "blocks" and card["split"]["seed"] == 0 and card["training_data_ids"]
+    assert len(card["curves"]["val_loss"]) == 2 and card["metrics"]["onnx_max_abs_diff"] <= 1e-4
+    # onnxruntime on real frames of the validation fold, against the restored PyTorch model
+    spec = _spec(speed="slow")
+    sources = open_sources(spec)
+    ds, split = prepare_data(spec, sources)
+    x = ds.inputs(torch.from_numpy(split.val))
+    _, model = load_run(run)
+    with torch.no_grad():
+        want = model(x).numpy()
+    got = onnx_session(run / "model.onnx").run(["steering"], {"image": x.numpy()})[0]  # type: ignore[attr-defined]
+    assert np.abs(got - want).max() <= 1e-4
+    events = [json.loads(line)["event"] for line in progress.read_text().splitlines()]
+    assert events == ["start", "epoch", "epoch", "done"]
+
+
+def test_early_stopping_triggers_and_keeps_the_best_epoch(tmp_path: Path) -> None:
+    # lr = 0: the validation loss can never improve after epoch 1, so training stops after 1 + patience epochs
+    spec = _spec(train=TrainConfig(max_epochs=20, patience=3, learning_rate=0.0, batch_size=16, threads=2))
+    card = train_run(spec, tmp_path / "run", progress=False)
+    assert card["metrics"]["stopped_early"] and card["metrics"]["epochs_run"] == 4
+    assert card["metrics"]["best_epoch"] == 1
+
+
+@pytest.mark.slow
+def test_cross_validated_multi_frame_groups_evaluate_and_ood(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import argparse
+
+    from trainer.cli import add_commands
+
+    parser = argparse.ArgumentParser()
+    add_commands(parser.add_subparsers())
+    common = ["--arch", "conv3d", "--crop-top", "60", "--fold", "all", "--n-folds", "2", "--n-periods", "1",
+              "--epochs", "2", "--batch-size", "16", "--no-progress", "--out", str(tmp_path / "runs"), "--json"]  # fmt: skip
+    for speed in ("slow", "fast"):  # the mechanics, on the one small real tub under two speed labels
+        args = parser.parse_args(["train", str(FIXTURE_TUB), "--speed", speed, *common])
+        assert args.func(args) == 0
+        runs = json.loads(capsys.readouterr().out)["runs"]
+        assert len(runs) == 2
+    groups = [str(tmp_path / "runs" / "slow-conv3d"), str(tmp_path / "runs" / "fast-conv3d")]
+    data = ["--data", f"slow={FIXTURE_TUB}", "--data", f"fast={FIXTURE_TUB}"]
+    args = parser.parse_args(["evaluate", *groups, *data, "--out", str(tmp_path / "eval"), "--json"])
+    assert args.func(args) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert [r["validation data speed"] for r in table["rows"]] == [
+        "slow",
+        "fast",
+        "fast",
+        "slow",
+        "known",
+        "novel",
+    ]
+    assert (tmp_path / "eval" / "offpolicy.md").is_file() and (tmp_path / "eval" / "offpolicy.png").is_file()
+    args = parser.parse_args(["ood", *groups, *data, "--out", str(tmp_path / "ood"), "--json"])
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["per_fold"]["rows"]) == 2 * 2 * 2 * 3  # groups x folds x metrics x points
+    assert all(0.0 <= r["auroc"] <= 1.0 for r in out["per_fold"]["rows"])
+    assert (tmp_path / "ood" / "ood_distances.png").is_file() and (
+        tmp_path / "ood" / "ood_auroc.csv"
+    ).is_file()
