@@ -1,18 +1,20 @@
 """The ONNX model pilot: a model artifact (model.onnx + card.json) run with onnxruntime, and its loading.
 
-card.json's `input` says how a camera frame becomes the model's input:
+card.json (the trainer's `drivelab-model-card/1`, trainer/artifact.py) says in `input` how camera frames
+become the model's input:
 
-    {"height": 120, "width": 160,       # the camera frame the model was trained on (resized to this)
-     "crop_top": 60,                    # rows removed from the top; the model sees height - crop_top rows
-     "frames": 1 | 3,                   # the last N frames, oldest first
-     "channel_order": "rgb" | "bgr",
-     "scaling": "unit" | "symmetric" | "raw" | {"scale": a, "offset": b} | {"mean": [...], "std": [...]}}
+    {"layout": "NHWC" | "NFHWC" | "NCHW",   # NFHWC: (batch, frames, H, W, 3), oldest frame first
+     "height": 60, "width": 160,           # what the model sees, after the crop
+     "source_height": 120,                 # the camera frame (resized to source_height x width first)
+     "crop_top": 60,                       # rows removed from the top of the camera frame
+     "frames": 1 | 3, "frame_step": 1,     # the last `frames` frames, `frame_step` camera frames apart
+     "channel_order": "RGB" | "BGR",
+     "scaling": "x / 255 (range [0, 1])"}  # or "unit", "symmetric" (x/127.5 - 1), "raw"
 
-"unit" is x/255, "symmetric" x/127.5 - 1, "raw" x; {"mean", "std"} apply to x/255 per channel. The model's
-input layout follows from its shape: (1, 3N, H, W) frames stacked on channels, (1, N, 3, H, W), or
-(1, H, W, 3N). `output` lists the outputs ("steering", optionally "throttle") in the order of the model's
-first output vector. Loading checks the sha256, the card against the model's input shape, and warms up;
-anything wrong raises ModelLoadError, and the caller keeps the model it had.
+`output.channels` lists the model's outputs ("steering", optionally "throttle") in the order of its first
+output vector; `onnx.sha256` is the checksum of model.onnx. Loading checks the sha256 (the command's and
+the card's), the card against the model's input shape, and warms up; anything wrong raises
+ModelLoadError, and the caller keeps the model it had.
 """
 
 from __future__ import annotations
@@ -45,57 +47,66 @@ class ModelLoadError(RuntimeError):
 
 @dataclass(frozen=True)
 class InputSpec:
-    """How a frame becomes model input (card.json `input`)."""
+    """How camera frames become model input (card.json `input`)."""
 
-    height: int
+    layout: str  # NHWC | NFHWC | NCHW
+    height: int  # model input rows (after the crop)
     width: int
+    source_height: int  # camera rows before the crop
     crop_top: int
     frames: int
-    channel_order: str
-    scale: np.ndarray  # (C,) float32, applied as x * scale + offset
+    frame_step: int
+    channel_order: str  # rgb | bgr
+    scale: np.ndarray  # (3,) float32: x * scale + offset
     offset: np.ndarray
 
     @classmethod
     def from_card(cls, raw: Any) -> InputSpec:
+        """Parse and check card.json `input`; raises ModelLoadError."""
         if not isinstance(raw, dict):
             raise ModelLoadError("card.json: 'input' must be an object")
         try:
             height, width = int(raw["height"]), int(raw["width"])
-            crop_top, frames = int(raw.get("crop_top", 0)), int(raw.get("frames", 1))
+            crop_top = int(raw.get("crop_top", 0))
+            source_height = int(raw.get("source_height", height + crop_top))
+            frames, step = int(raw.get("frames", 1)), int(raw.get("frame_step", 1))
         except (KeyError, TypeError, ValueError) as exc:
+            raise ModelLoadError(f"card.json: input needs integer height and width: {exc}") from None
+        if not (8 <= height <= 2000 and 8 <= width <= 2000 and 1 <= frames <= 16 and 1 <= step <= 16):
+            raise ModelLoadError(f"card.json: bad input size {height}x{width}, {frames} frame(s) step {step}")
+        if crop_top < 0 or source_height != height + crop_top:
             raise ModelLoadError(
-                f"card.json: input needs integer height, width (crop_top, frames): {exc}"
-            ) from None
-        order = str(raw.get("channel_order", raw.get("channels", "rgb"))).lower()
-        if not (8 <= height <= 2000 and 8 <= width <= 2000 and 0 <= crop_top < height and 1 <= frames <= 16):
-            raise ModelLoadError(
-                f"card.json: bad input size {height}x{width}, crop_top {crop_top}, frames {frames}"
+                f"card.json: source_height {source_height} != height {height} + crop_top {crop_top}"
             )
+        layout = str(raw.get("layout", "NFHWC" if frames > 1 else "NHWC")).upper()
+        if layout not in ("NHWC", "NFHWC", "NCHW"):
+            raise ModelLoadError(f"card.json: unknown input layout {layout!r}")
+        order = str(raw.get("channel_order", "RGB")).lower()
         if order not in ("rgb", "bgr"):
-            raise ModelLoadError(f"card.json: channel_order must be 'rgb' or 'bgr', got {order!r}")
+            raise ModelLoadError(f"card.json: channel_order must be RGB or BGR, got {order!r}")
         scale, offset = _scaling(raw.get("scaling", "unit"))
-        return cls(height, width, crop_top, frames, order, scale, offset)
+        return cls(layout, height, width, source_height, crop_top, frames, step, order, scale, offset)
 
-    @property
-    def model_height(self) -> int:
-        return self.height - self.crop_top
+    def expected_shape(self) -> list[int | None]:
+        """The model input shape this spec implies (batch dimension None)."""
+        c, h, w, f = 3, self.height, self.width, self.frames
+        if self.layout == "NFHWC":
+            return [None, f, h, w, c]
+        if self.layout == "NCHW":
+            return [None, c * f, h, w]
+        return [None, h, w, c * f]
 
 
 def _scaling(raw: Any) -> tuple[np.ndarray, np.ndarray]:
     ones = np.ones(3, np.float32)
-    named = {"unit": (1 / 255.0, 0.0), "symmetric": (1 / 127.5, -1.0), "raw": (1.0, 0.0)}
-    if isinstance(raw, str) and raw in named:
-        a, b = named[raw]
-        return ones * a, ones * b
-    if isinstance(raw, dict) and "mean" in raw and "std" in raw:
-        mean = np.asarray(raw["mean"], np.float32).reshape(-1)
-        std = np.asarray(raw["std"], np.float32).reshape(-1)
-        if mean.size != 3 or std.size != 3 or not np.all(std > 0):
-            raise ModelLoadError("card.json: scaling mean/std need 3 values each, std > 0")
-        return (1 / 255.0 / std).astype(np.float32), (-mean / std).astype(np.float32)
-    if isinstance(raw, dict) and "scale" in raw:
-        return ones * float(raw["scale"]), ones * float(raw.get("offset", 0.0))
-    raise ModelLoadError(f"card.json: unknown scaling {raw!r}")
+    text = str(raw).replace(" ", "").lower()
+    if text in ("unit", "x/255") or text.startswith("x/255("):
+        return ones / 255.0, ones * 0.0
+    if text in ("symmetric", "x/127.5-1") or text.startswith("x/127.5-1("):
+        return ones / 127.5, -ones
+    if text in ("raw", "x"):
+        return ones, ones * 0.0
+    raise ModelLoadError(f"card.json: unknown input scaling {raw!r}")
 
 
 class OnnxPilot:
@@ -108,8 +119,8 @@ class OnnxPilot:
         self.name = f"onnx:{model_id}"
         self.card = card
         self.spec = InputSpec.from_card(card.get("input"))
-        outputs = card.get("output", ["steering"])
-        names = list(outputs) if isinstance(outputs, list) else [k for k, v in dict(outputs).items() if v]
+        outputs = card.get("output", {"channels": ["steering"]})
+        names = list(outputs.get("channels", [])) if isinstance(outputs, dict) else list(outputs)
         if not names or names[0] != "steering":
             raise ModelLoadError(f"card.json: output must start with 'steering', got {outputs!r}")
         self.outputs_throttle = len(names) > 1 and names[1] == "throttle"
@@ -121,33 +132,23 @@ class OnnxPilot:
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelLoadError(f"onnxruntime cannot load the model: {exc}") from None
         self._input = self.session.get_inputs()[0]
-        self._layout = self._check_shape(list(self._input.shape))
-        self._history: deque[np.ndarray] = deque(maxlen=self.spec.frames)
+        self._check_shape(list(self._input.shape))
+        self._history: deque[np.ndarray] = deque(maxlen=(self.spec.frames - 1) * self.spec.frame_step + 1)
         self._last_seq: int | None = None
         self.warmup_ms = self._warm_up()
 
-    def _check_shape(self, shape: list[Any]) -> str:
-        s, c = self.spec, 3 * self.spec.frames
-        h, w = s.model_height, s.width
+    def _check_shape(self, shape: list[Any]) -> None:
+        want = self.spec.expected_shape()
         dims = [d if isinstance(d, int) else None for d in shape]
-        for layout, want in (
-            ("nchw", [None, c, h, w]),
-            ("nfchw", [None, s.frames, 3, h, w]),
-            ("nhwc", [None, h, w, c]),
+        if len(dims) != len(want) or any(
+            a is not None and a != b for a, b in zip(dims[1:], want[1:], strict=True)
         ):
-            if len(dims) == len(want) and all(
-                b is None or a == b for a, b in zip(dims[1:], want[1:], strict=True)
-            ):
-                return layout
-        raise ModelLoadError(
-            f"model input shape {shape} does not match the card: {s.frames} frame(s) of {h}x{w}x3 "
-            f"(height {s.height} - crop_top {s.crop_top})"
-        )
+            raise ModelLoadError(
+                f"model input shape {shape} does not match the card's {self.spec.layout} {want}"
+            )
 
     def _warm_up(self) -> float:
-        x = self._tensor(
-            [np.zeros((self.spec.model_height, self.spec.width, 3), np.float32)] * self.spec.frames
-        )
+        x = self._tensor([np.zeros((self.spec.height, self.spec.width, 3), np.float32)] * self.spec.frames)
         t0 = time.perf_counter()
         for _ in range(3):
             try:
@@ -162,8 +163,8 @@ class OnnxPilot:
     def preprocess(self, image: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB camera frame -> (h, w, 3) float32 as the model was trained."""
         s = self.spec
-        if image.shape[:2] != (s.height, s.width):
-            image = cv2.resize(image, (s.width, s.height), interpolation=cv2.INTER_AREA)
+        if image.shape[:2] != (s.source_height, s.width):
+            image = cv2.resize(image, (s.width, s.source_height), interpolation=cv2.INTER_AREA)
         image = image[s.crop_top :]
         if s.channel_order == "bgr":
             image = image[..., ::-1]
@@ -171,10 +172,10 @@ class OnnxPilot:
 
     def _tensor(self, frames: list[np.ndarray]) -> np.ndarray:
         stack = np.stack(frames)  # (F, h, w, 3), oldest first
-        if self._layout == "nchw":
+        if self.spec.layout == "NFHWC":
+            x = stack[None]
+        elif self.spec.layout == "NCHW":
             x = stack.transpose(0, 3, 1, 2).reshape(1, -1, stack.shape[1], stack.shape[2])
-        elif self._layout == "nfchw":
-            x = stack.transpose(0, 3, 1, 2)[None]
         else:
             x = stack.transpose(1, 2, 0, 3).reshape(1, stack.shape[1], stack.shape[2], -1)
         return np.ascontiguousarray(x, dtype=np.float32)
@@ -189,9 +190,10 @@ class OnnxPilot:
             self._history.clear()  # a gap: the window must be consecutive frames, as in training
         self._last_seq = obs.seq
         self._history.append(self.preprocess(obs.image))
-        if len(self._history) < self.spec.frames:
+        if len(self._history) < self._history.maxlen:  # type: ignore[operator]
             return STOP  # the first frames of a multi-frame model: not enough past yet
-        out = np.asarray(self.session.run(None, {self._input.name: self._tensor(list(self._history))})[0])
+        window = list(self._history)[:: self.spec.frame_step]
+        out = np.asarray(self.session.run(None, {self._input.name: self._tensor(window)})[0])
         vec = out.reshape(-1)
         throttle = float(vec[1]) if self.outputs_throttle else 0.0
         return Command(float(vec[0]), throttle)
@@ -222,7 +224,9 @@ def _parse_card(raw: bytes) -> dict[str, Any]:
 def build_pilot(model_bytes: bytes, card: dict[str, Any], model_id: str, sha256: str | None) -> OnnxPilot:
     """Check the checksum (the command's and the card's) and build the pilot; raises ModelLoadError."""
     digest = hashlib.sha256(model_bytes).hexdigest()
-    for where, want in (("command", sha256), ("card.json", card.get("sha256"))):
+    onnx_info = card.get("onnx")
+    card_sha = onnx_info.get("sha256") if isinstance(onnx_info, dict) else card.get("sha256")
+    for where, want in (("command", sha256), ("card.json", card_sha)):
         if want is not None and want != digest:
             raise ModelLoadError(
                 f"model.onnx sha256 {digest[:12]}... does not match the {where}'s {str(want)[:12]}..."
