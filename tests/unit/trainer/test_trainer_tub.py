@@ -1,4 +1,4 @@
-"""Donkey tub v2: the donkeycar-written fixture reads right, written tubs match its layout, bad tubs fail clearly."""
+"""Donkey tub v2: the donkeycar fixture reads right, written tubs match its layout, bad tubs fail clearly."""
 
 from __future__ import annotations
 
