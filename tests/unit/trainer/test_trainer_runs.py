@@ -74,7 +74,8 @@ def test_cross_validated_multi_frame_groups_evaluate_and_ood(
 
     parser = argparse.ArgumentParser()
     add_commands(parser.add_subparsers())
-    common = [
+    common = ["--arch", "conv3d", "--crop-top", "60", "--fold", "all", "--n-folds", "2", "--n-periods", "1"]
+    common += ["--epochs", "2", "--batch-size", "16"]
         "--arch",
         "conv3d",
         "--crop-top",
