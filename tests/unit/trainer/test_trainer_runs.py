@@ -76,21 +76,6 @@ def test_cross_validated_multi_frame_groups_evaluate_and_ood(
     add_commands(parser.add_subparsers())
     common = ["--arch", "conv3d", "--crop-top", "60", "--fold", "all", "--n-folds", "2", "--n-periods", "1"]
     common += ["--epochs", "2", "--batch-size", "16"]
-        "--arch",
-        "conv3d",
-        "--crop-top",
-        "60",
-        "--fold",
-        "all",
-        "--n-folds",
-        "2",
-        "--n-periods",
-        "1",
-        "--epochs",
-        "2",
-        "--batch-size",
-        "16",
-    ]
     common += ["--no-progress", "--json", "--out", str(tmp_path / "runs")]
     for speed in ("slow", "fast"):  # the mechanics, on the one small real tub under two speed labels
         args = parser.parse_args(["train", str(FIXTURE_TUB), "--speed", speed, *common])
