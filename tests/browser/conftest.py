@@ -1,8 +1,10 @@
-"""Browser test fixtures: one headless Debian chromium per session, a fresh context per test."""
+"""Browser test fixtures: one headless Debian chromium per session, a fresh context per test, and a real
+lab stack (`drivelab server` + `drivelab car --backend sim` processes) per test module."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -15,6 +17,7 @@ from tests.browser.browser_fixtures import (
     start_static_server,
     watch_page,
 )
+from tests.browser.live_stack import LiveStack, start_stack
 
 
 @pytest.fixture(scope="session")
@@ -62,3 +65,25 @@ def static_web() -> Iterator[StaticServer]:
         yield server
     finally:
         server.close()
+
+
+@pytest.fixture(scope="module")
+def live_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveStack]:
+    """A real server with one simulated car streaming to it (shared by the tests of one module)."""
+    stack = start_stack(Path(tmp_path_factory.mktemp("stack")))
+    try:
+        yield stack
+    finally:
+        stack.stop()
+
+
+@pytest.fixture
+def stack(live_stack: LiveStack) -> LiveStack:
+    """The live stack with its car in a known state: armed, user mode, throttle 0, not recording."""
+    car = live_stack.car()
+    if car["recording"] is not None:
+        live_stack.post(f"/api/sessions/{car['recording']['session_id']}/stop")
+    live_stack.command({"kind": "arm"})
+    live_stack.command({"kind": "set_mode", "mode": "user"})
+    live_stack.command({"kind": "set_throttle", "throttle": 0.0})
+    return live_stack

@@ -2,9 +2,17 @@
 
 import { RollingChart } from "./chart.js";
 
-const fmt = (v, digits = 2) => (typeof v === "number" && Number.isFinite(v) ? v.toFixed(digits) : "–");
+/** A number with fixed digits ("–" when unknown); never "-0.00". */
+function fmt(v, digits = 2) {
+  if (typeof v !== "number" || !Number.isFinite(v)) return "–";
+  const text = v.toFixed(digits);
+  return Number(text) === 0 ? (0).toFixed(digits) : text;
+}
 
-/** Set a centred bar (value in [-1, 1]) as a fill from the middle. */
+/**
+ * Set a centred bar (value in [-1, 1]) as a fill from the middle. Steering bars (class bar-steer) grow to
+ * the left for positive values, because steering > 0 turns left.
+ */
 function setBar(bar, value) {
   const fill = bar.firstElementChild;
   if (typeof value !== "number" || !Number.isFinite(value)) {
@@ -12,9 +20,9 @@ function setBar(bar, value) {
     return;
   }
   const v = Math.max(-1, Math.min(1, value));
+  const towardsRight = bar.classList.contains("bar-steer") ? v < 0 : v >= 0;
   fill.style.width = `${Math.abs(v) * 50}%`;
-  fill.style.left = v >= 0 ? "50%" : `${50 - Math.abs(v) * 50}%`;
-  bar.classList.toggle("bar-negative", v < 0);
+  fill.style.left = towardsRight ? "50%" : `${50 - Math.abs(v) * 50}%`;
 }
 
 /**
@@ -56,18 +64,19 @@ export class CarCard {
       this.send("throttle", { kind: "set_throttle", throttle: Number(el.throttle.value) }, "throttle"),
     );
     el.delay.addEventListener("change", () => {
-      const ms = Number(el.delay.value);
-      if (!Number.isFinite(ms) || ms < 0 || ms > Number(el.delay.max)) {
-        this.setStatus(`delay must be 0–${el.delay.max} ms`, "error");
+      // Only "is it a number" here: the server owns the limits and its refusal is shown.
+      const ms = el.delay.value === "" ? NaN : Number(el.delay.value);
+      if (!Number.isFinite(ms)) {
+        this.setStatus("delay must be a number of milliseconds", "error");
         this.syncControls();
         return;
       }
       this.send("delay", { kind: "set_delay", artificial_delay_ms: ms }, `delay ${ms} ms`);
     });
     el.trim.addEventListener("change", () => {
-      const trim = Number(el.trim.value);
-      if (!Number.isFinite(trim) || Math.abs(trim) > Number(el.trim.max)) {
-        this.setStatus(`trim must be within ±${el.trim.max}`, "error");
+      const trim = el.trim.value === "" ? NaN : Number(el.trim.value);
+      if (!Number.isFinite(trim)) {
+        this.setStatus("trim must be a number", "error");
         this.syncControls();
         return;
       }
@@ -136,12 +145,18 @@ export class CarCard {
     el.backend.textContent = car.backend ? car.backend : "";
     el.link.textContent = car.connected ? "car online" : "car offline";
     el.link.dataset.state = car.connected ? "ok" : "off";
+    const badge = el["estop-state"];
     if (car.estopped) {
-      el["estop-state"].textContent = "E-STOPPED";
-      el["estop-state"].dataset.state = "estopped";
+      badge.textContent = "E-STOPPED";
+      badge.dataset.state = "estopped";
+    } else if (car.armed === null || car.armed === undefined) {
+      badge.textContent = "state unknown";
+      badge.dataset.state = "off";
     } else {
-      el["estop-state"].textContent = car.armed ? "armed" : "disarmed";
-      el["estop-state"].dataset.state = car.armed ? "ok" : "warn";
+      // A car disarms itself on a watchdog trip; it moves again only after a re-arm.
+      const reason = car.stop_reason ? ` (${car.stop_reason})` : "";
+      badge.textContent = car.armed ? "armed" : `disarmed${reason}`;
+      badge.dataset.state = car.armed ? "ok" : "warn";
     }
     el.model.textContent = car.model_id ? `model ${car.model_id}` : "no model";
     this.root.classList.toggle("is-estopped", Boolean(car.estopped));

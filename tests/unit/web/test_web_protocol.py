@@ -68,3 +68,9 @@ def test_modes_in_the_mode_select_match_js_modes() -> None:
     assert select is not None
     options = re.findall(r'<option value="([a-z_]+)"', select[0])
     assert options == js_frozen_array(PROTOCOL_JS.read_text(encoding="utf-8"), "MODES")
+
+
+def test_js_modes_match_the_wire_protocol() -> None:
+    from car_agent import wire
+
+    assert js_frozen_array(PROTOCOL_JS.read_text(encoding="utf-8"), "MODES") == list(wire.MODES)
