@@ -2,20 +2,32 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
-from tests.browser.browser_fixtures import StaticServer
+from tests.browser.browser_fixtures import PageErrors, StaticServer, watch_page
 
 pytestmark = pytest.mark.browser
 
 
-@pytest.fixture
-def modules(page: Any, static_web: StaticServer) -> Any:
-    """A page on the dashboard's origin where `import('/js/...')` works (the page itself is a listing)."""
+@pytest.fixture(scope="module")
+def modules(chromium: Any, static_web: StaticServer) -> Iterator[Any]:
+    """One page on the dashboard's origin where `import('/js/...')` works (the page itself is a listing).
+
+    The modules under test are pure, so the tests share it.
+    """
+    context = chromium.new_context()
+    page = context.new_page()
+    errors = PageErrors()
+    watch_page(page, errors)
     page.goto(f"{static_web.url}/js/")
-    return page
+    try:
+        yield page
+    finally:
+        context.close()
+    assert not errors.uncaught, f"uncaught exceptions in the page: {errors.uncaught}"
 
 
 FRAME_JS = """
