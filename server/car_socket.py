@@ -20,7 +20,6 @@ from server.hub import CarHub, CarLink
 log = logging.getLogger(__name__)
 
 HELLO_TIMEOUT_S = 5.0
-CLOSE_REPLACED = 4409
 CLOSE_PROTOCOL = 4400
 CLOSE_SERVER_ERROR = 1011
 

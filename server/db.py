@@ -6,7 +6,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from sqlalchemy import Float, Integer, String, create_engine, event, select
+from sqlalchemy import Float, Integer, String, bindparam, create_engine, event, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
@@ -116,6 +116,22 @@ class Database:
                 row.frame_count = frame_count
                 row.first_capture_time = first
                 row.last_capture_time = last
+
+    def update_progress_many(self, rows: list[tuple[str, int, float | None, float | None]]) -> None:
+        """(session_id, frame_count, first, last) for many sessions in one executemany UPDATE."""
+        if not rows:
+            return
+        stmt = (
+            update(SessionRow)
+            .where(SessionRow.id == bindparam("sid"))
+            .values(
+                frame_count=bindparam("n"),
+                first_capture_time=bindparam("first"),
+                last_capture_time=bindparam("last"),
+            )
+        )
+        with self.engine.begin() as conn:
+            conn.execute(stmt, [{"sid": r[0], "n": r[1], "first": r[2], "last": r[3]} for r in rows])
 
     def set_status(self, session_id: str, status: str, path: str | None = None) -> SessionRow | None:
         """Move a session to stopped/deleted/recording (stamping the time); returns the updated row."""

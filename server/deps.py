@@ -1,4 +1,7 @@
-"""FastAPI dependencies as Annotated aliases: app state objects and operator authentication."""
+"""FastAPI dependencies as Annotated aliases: app state objects and operator authentication.
+
+All are `async def`: they only read app.state, and sync dependencies would each cost a threadpool hop.
+"""
 
 from __future__ import annotations
 
@@ -17,36 +20,37 @@ from server.settings import ServerSettings
 _bearer = HTTPBearer(auto_error=False, description="the operator token printed at start-up")
 
 
-def get_settings(request: Request) -> ServerSettings:
+async def get_settings(request: Request) -> ServerSettings:
     return request.app.state.settings  # type: ignore[no-any-return]
 
 
-def get_hub(request: Request) -> CarHub:
+async def get_hub(request: Request) -> CarHub:
     return request.app.state.hub  # type: ignore[no-any-return]
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.db  # type: ignore[no-any-return]
 
 
-def get_recorder(request: Request) -> Recorder:
+async def get_recorder(request: Request) -> Recorder:
     return request.app.state.recorder  # type: ignore[no-any-return]
 
 
-def get_tokens(request: Request) -> TokenStore:
+async def get_tokens(request: Request) -> TokenStore:
     return request.app.state.tokens  # type: ignore[no-any-return]
 
 
-def get_readers(request: Request) -> SessionReaders:
+async def get_readers(request: Request) -> SessionReaders:
     return request.app.state.readers  # type: ignore[no-any-return]
 
 
-def require_operator(
+async def require_operator(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> None:
     """401 unless the request carries `Authorization: Bearer <operator token>`."""
+    # async on purpose: sync dependencies take a threadpool hop on every request (the e-stop path).
     try:
-        get_tokens(request).check_operator(creds.credentials if creds else None)
+        request.app.state.tokens.check_operator(creds.credentials if creds else None)
     except AuthError as exc:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED, str(exc), headers={"WWW-Authenticate": "Bearer"}

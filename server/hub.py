@@ -26,6 +26,8 @@ log = logging.getLogger(__name__)
 # Messages waiting for a car beyond this are dropped (heartbeats first): a car that does not read its
 # socket must not grow the server's memory.
 MAX_CAR_QUEUE = 256
+CARS_COALESCE_S = 0.1  # car-list changes (connects, acks with new state) batch into one viewer message
+CLOSE_REPLACED = 4409  # another connection of the same car_id took over
 
 
 class HubError(Exception):
@@ -152,6 +154,7 @@ class CarHub:
         self._tasks: list[asyncio.Task[None]] = []
         self._ids = itertools.count(1)
         self._prefix = secrets.token_hex(3)
+        self._cars_scheduled = False
 
     async def start(self) -> None:
         self._tasks = [
@@ -179,7 +182,7 @@ class CarHub:
             old_close = link.close
             self._drop_link(link)
             with contextlib.suppress(Exception):
-                await old_close(1000, "replaced by a new connection")
+                await old_close(CLOSE_REPLACED, "replaced by a new connection of this car")
         if link is None:
             link = CarLink(hello.car_id)
             self.cars[hello.car_id] = link
@@ -324,11 +327,18 @@ class CarHub:
         )
 
     def broadcast_cars(self) -> None:
-        if not self.viewers:
+        """Send viewers the car list soon: changes within CARS_COALESCE_S go out as one message."""
+        if not self.viewers or self._cars_scheduled:
             return
-        msg = self.cars_message()
-        for v in self.viewers:
-            v.offer_cars(msg)
+        self._cars_scheduled = True
+        asyncio.get_running_loop().call_later(CARS_COALESCE_S, self._send_cars)
+
+    def _send_cars(self) -> None:
+        self._cars_scheduled = False
+        if self.viewers:
+            msg = self.cars_message()
+            for v in self.viewers:
+                v.offer_cars(msg)
 
     # ---- background loops ---------------------------------------------------------------------------
 

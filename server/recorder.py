@@ -14,7 +14,7 @@ import os
 import secrets
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from car_agent import recording as rec
@@ -22,6 +22,8 @@ from car_agent.wire import CarState, FrameHeader
 from server.db import DELETED, RECORDING, STOPPED, Database, SessionRow
 
 log = logging.getLogger(__name__)
+
+PROGRESS_INTERVAL_S = 2.0  # how often frame counts of live sessions reach the database
 
 
 class RecorderError(Exception):
@@ -58,7 +60,6 @@ class ActiveRecording:
     writer: rec.SessionWriter
     first_capture: float | None = None
     last_capture: float | None = None
-    committed_at: float = field(default_factory=time.monotonic)
     failed: bool = False
 
     @property
@@ -78,6 +79,7 @@ class Recorder:
         self.active: dict[str, ActiveRecording] = {}  # by car_id
         self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
         self._dirty: set[str] = set()
+        self._progress_at = time.monotonic()
 
     # ---- lifecycle ----------------------------------------------------------------------------------
 
@@ -172,6 +174,12 @@ class Recorder:
         await loop.run_in_executor(self._pool, active.writer.close)
         return await loop.run_in_executor(self._pool, self._finish, active)
 
+    def _write_progress(self, rows: list[tuple[str, int, float | None, float | None]]) -> None:
+        try:
+            self.db.update_progress_many(rows)
+        except Exception:
+            log.exception("could not record session progress")
+
     def _finish(self, active: ActiveRecording) -> SessionRow:
         self.db.update_progress(
             active.session_id, active.writer.count, active.first_capture, active.last_capture
@@ -217,29 +225,24 @@ class Recorder:
             *(loop.run_in_executor(self._pool, a.writer.sync) for a in batch), return_exceptions=True
         )
         done = []
-        now = time.monotonic()
         for active, result in zip(batch, results, strict=True):
             if isinstance(result, BaseException):
                 if not active.failed:
-                    log.error(
-                        "session %s: commit failed: %r (frames stay unacknowledged)",
-                        active.session_id,
-                        result,
-                    )
+                    log.error("session %s: commit failed: %r (not acknowledged)", active.session_id, result)
                 active.failed = True
                 self._dirty.add(active.car_id)
             else:
                 active.failed = False
                 done.append(active)
-                if now - active.committed_at > 1.0:  # progress in the DB about once a second
-                    active.committed_at = now
-                    self._pool.submit(
-                        self.db.update_progress,
-                        active.session_id,
-                        result,
-                        active.first_capture,
-                        active.last_capture,
-                    )
+        now = time.monotonic()
+        if now - self._progress_at >= PROGRESS_INTERVAL_S and self.active:
+            # One batched UPDATE for all sessions: per-session ORM work in threads starves the event loop.
+            self._progress_at = now
+            rows = [
+                (a.session_id, a.writer.durable, a.first_capture, a.last_capture)
+                for a in self.active.values()
+            ]
+            self._pool.submit(self._write_progress, rows)
         return done
 
     # ---- stored sessions ----------------------------------------------------------------------------

@@ -107,8 +107,13 @@ def test_viewer_gets_cars_frames_and_drives(live_server: LiveServer) -> None:
             WireCar(live_server.car_url("car-c"), "car-c") as car,
             connect(live_server.viewer_url(), compression=None) as viewer,
         ):
-            first = json.loads(await viewer.recv())
-            assert first["type"] == "cars" and first["cars"][0]["car_id"] == "car-c"
+            async with asyncio.timeout(5):  # the car list arrives on connect, and again when it changes
+                cars: list = []
+                while not cars:
+                    msg = json.loads(await viewer.recv())
+                    assert msg["type"] == "cars"
+                    cars = msg["cars"]
+            assert cars[0]["car_id"] == "car-c" and cars[0]["connected"]
             await car.send_frame(1, jpeg, steering=0.25)
             got_frame = got_telemetry = False
             async with asyncio.timeout(5):
