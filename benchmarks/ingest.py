@@ -212,7 +212,8 @@ async def run_level(server: ServerProc, k: int, seconds: float, jpeg: bytes, tok
 def format_row(row: dict) -> str:
     return (
         f"{row['cars']:>5} {row['fps']:>7.0f} {row['sent']:>7} {row['lost']:>5} {row['viewer_frames']:>6} "
-        f"{row['p50_ms']:>7.1f} {row['p99_ms']:>7.1f} {row['estop_p50_ms']:>9.1f} {row['estop_p99_ms']:>9.1f} "
+        f"{row['p50_ms']:>7.1f} {row['p99_ms']:>7.1f} "
+        f"{row['estop_p50_ms']:>9.1f} {row['estop_p99_ms']:>9.1f} "
         f"{row['server_cpu']:>7.0%} {row['load_cpu']:>8.0%}"
     )
 

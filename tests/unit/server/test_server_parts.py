@@ -1,0 +1,100 @@
+"""Viewer message validation, the CLI's parser and settings, the hub's frame dedup without sockets."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+from pathlib import Path
+
+import pytest
+
+from car_agent import wire
+from server import cli
+from server.db import Database
+from server.hub import CarHub
+from server.recorder import Recorder
+from server.viewer import VIEWER_MESSAGE_TYPES, ViewerMessageError, parse_viewer_message
+
+
+def test_viewer_messages_are_validated() -> None:
+    assert set(VIEWER_MESSAGE_TYPES) == {"cars", "telemetry", "frame", "drive", "estop"}
+    ok = parse_viewer_message(json.dumps({"type": "drive", "car_id": "c", "steering": 0.5, "throttle": -1}))
+    assert ok["steering"] == 0.5
+    assert parse_viewer_message('{"type": "estop", "car_id": "c"}')["type"] == "estop"
+    for bad in (
+        "nope",
+        "[]",
+        '{"type": "cars", "car_id": "c"}',  # a server->browser type
+        '{"type": "estop"}',
+        '{"type": "drive", "car_id": "c", "steering": 2, "throttle": 0}',
+        '{"type": "drive", "car_id": "c", "steering": NaN, "throttle": 0}',
+        '{"type": "drive", "car_id": "c", "steering": true, "throttle": 0}',
+        json.dumps({"type": "estop", "car_id": "c", "pad": "x" * 5000}),
+    ):
+        with pytest.raises(ViewerMessageError):
+            parse_viewer_message(bad)
+
+
+def test_cli_registers_server_and_up_with_overrides(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    cli.add_commands(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["server", "--port", "9001", "--data-dir", str(tmp_path)])
+    assert args.func is cli.run_server
+    s = cli._settings(args)
+    assert s.port == 9001 and s.data_dir == tmp_path and s.host == "127.0.0.1"
+    up = parser.parse_args(["up"])
+    assert up.func is cli.run_up and (up.host, up.port) == ("127.0.0.1", 8000)
+    cmd = cli._car_command(up, "http://127.0.0.1:8000", "tok")
+    assert cmd[2:] == ["drivelab.cli", "car", "--server", "http://127.0.0.1:8000", "--token", "tok",
+                       "--backend", "sim", "--car-id", cli.UP_CAR_ID]  # fmt: skip
+
+
+def _hello(car_id: str, boot: str) -> wire.Hello:
+    state = wire.CarState(
+        mode="user", armed=True, estopped=False, throttle=0.2, steering_trim=0.0, artificial_delay_ms=0.0,
+        recording=False, model_id=None, link_ok=True,
+    )  # fmt: skip
+    return wire.Hello(
+        protocol_version=wire.PROTOCOL_VERSION, car_id=car_id, boot_id=boot, backend="t", clock_offset_s=5.0,
+        state=state,
+    )  # fmt: skip
+
+
+def _frame(seq: int) -> wire.Frame:
+    h = wire.FrameHeader(seq=seq, capture_time=float(seq), steering=0.0, throttle=0.0, mode="user")
+    return wire.Frame(h, b"\xff\xd8" + bytes([seq % 256]) * 10)
+
+
+def test_hub_dedups_records_and_acks_once_durable(tmp_path: Path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=1)
+
+    async def run() -> list[str]:
+        hub = CarHub(recorder, commit_interval_s=0.0)
+        await hub.start()
+        out: asyncio.Queue[str] = asyncio.Queue()
+
+        async def close(code: int, reason: str) -> None:
+            pass
+
+        link = await hub.connect(_hello("c1", "b1"), out, close)
+        row = recorder.start("c1", link.state)
+        for seq in (0, 1, 2, 1, 2, 3):  # 1 and 2 replayed
+            hub.on_frame(link, _frame(seq))
+        await asyncio.sleep(0.2)
+        await recorder.stop("c1")
+        await hub.stop()
+        sent = []
+        while not out.empty():
+            sent.append(out.get_nowait())
+        assert db.get_session(row.id).frame_count == 4  # type: ignore[union-attr]
+        return sent
+
+    sent = asyncio.run(run())
+    recorder.close()
+    acks = [wire.decode_server_message(m) for m in sent]
+    frame_acks = [m for m in acks if isinstance(m, wire.FrameAck)]
+    assert frame_acks and frame_acks[-1].seq == 3 and frame_acks[-1].boot_id == "b1"
+    assert [m.seq for m in frame_acks] == sorted(m.seq for m in frame_acks)
+    db.close()
