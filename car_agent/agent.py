@@ -20,7 +20,7 @@ from typing import Any
 
 from car_agent import __version__, wire
 from car_agent.backends.guard import GuardedBackend, GuardError
-from car_agent.core import CarBackend, Clock, Observation, Pilot, RealClock
+from car_agent.core import CarBackend, Clock, Pilot, RealClock
 from car_agent.drive import DelayConfig, DriveLoop, LoopStats, StepRecord
 from car_agent.link import Link, LinkConfig
 from car_agent.pilots.modes import ModePilot, ModePilotError
@@ -62,7 +62,7 @@ class CarAgent:
         teacher: Pilot | None = None,
         label_from_teacher: bool = False,
         events: Callable[[], Sequence[Any]] | None = None,
-        pose: Callable[[Observation], tuple[float, float, float] | None] | None = None,
+        pose: Callable[[], tuple[float, float, float] | None] | None = None,
         clock: Clock | None = None,
         model_loader: Callable[[wire.LoadModel], OnnxPilot] | None = None,
     ) -> None:
@@ -71,7 +71,7 @@ class CarAgent:
         self.clock = clock or RealClock()
         self.remote = RemoteUserPilot(config.user_timeout_s)
         self.pilot = ModePilot(
-            self.remote, teacher=teacher, label_from_teacher=label_from_teacher, mode=config.mode
+            self.remote, teacher=teacher, label_from_teacher=label_from_teacher, mode=config.mode, pose=pose
         )
         self.pilot.throttle = config.throttle
         self.spool = Spool(config.spool_frames, config.spool_bytes)
@@ -104,7 +104,6 @@ class CarAgent:
         self.recording = False
         self.session_id: str | None = None
         self._events = events
-        self._pose = pose
         self._model_loader = model_loader or (lambda cmd: load_model_from_url(cmd, link.server, link.token))
         self._loading = threading.Lock()
         self._arm_on_link = config.armed_at_start
@@ -216,6 +215,16 @@ class CarAgent:
             changes["nominal_compute_s"] = cmd.nominal_compute_ms / 1e3
         if changes:
             self.loop.delay = dataclasses.replace(self.loop.delay, **changes)
+            self._tell_teacher_latency()
+
+    def _tell_teacher_latency(self) -> None:
+        """A predictive teacher plans for the capture -> apply time; keep it in step with the delay."""
+        teacher = self.pilot.teacher
+        if teacher is not None and hasattr(teacher, "latency_s"):
+            d = self.loop.delay
+            teacher.latency_s = d.artificial_delay_s + (
+                d.nominal_compute_s if d.compute == "nominal" else 0.0
+            )
 
     def _start_model_load(self, command_id: str, cmd: wire.LoadModel) -> None:
         if not self._loading.acquire(blocking=False):
@@ -249,7 +258,6 @@ class CarAgent:
             self.guard.arm()
             self.link.send(wire.StateReport(state=self.state()))
         decision = self.pilot.decision_for(record.obs.seq)
-        pose = self._pose(record.obs) if self._pose is not None else None
         header = wire.FrameHeader(
             seq=record.obs.seq,
             capture_time=record.obs.capture_time,
@@ -262,7 +270,7 @@ class CarAgent:
             compute_ms=min(record.compute_s * 1e3, 600_000.0),
             latency_ms=min(max(record.latency_s * 1e3, 0.0), 600_000.0),
             speed=_finite_or_none(record.obs.speed),
-            pose=pose,
+            pose=decision.pose if decision else None,
         )
         self.streamer.offer(OutgoingFrame(record.obs.image, header))
         self._forward_events()

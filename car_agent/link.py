@@ -126,6 +126,7 @@ class Link:
         self._thread: threading.Thread | None = None
         self._ws: ClientConnection | None = None
         self._connected_at = 0.0
+        self._beat_seen = asyncio.Event()
 
     # ---- called from any thread -------------------------------------------------------------------------
 
@@ -219,6 +220,7 @@ class Link:
 
     async def _session(self, ws: ClientConnection) -> None:
         self._ws = ws
+        self._beat_seen = asyncio.Event()
         offset, rtt = self.clock.estimate()
         await ws.send(wire.encode_car_message(self._hello(offset, rtt)))
         self.stats.connects += 1
@@ -264,6 +266,7 @@ class Link:
             now = time.monotonic()
             if isinstance(msg, wire.Heartbeat):
                 self.last_heartbeat = now
+                self._beat_seen.set()
             elif isinstance(msg, wire.FrameAck):
                 if msg.car_id == self.car_id and msg.boot_id == self.boot_id:
                     self.spool.ack(msg.seq)
@@ -279,6 +282,9 @@ class Link:
     async def _sender(self, ws: ClientConnection) -> None:
         assert self._wake is not None
         sent_upto = self.spool.stats().acked_upto  # replay everything not acknowledged
+        # Send nothing but the hello until the server has accepted us with a heartbeat: a server that
+        # closes at once (overloaded, restarting) would otherwise swallow queued messages.
+        await self._beat_seen.wait()
         while True:
             self._wake.clear()
             if self._stopping.is_set():
@@ -289,7 +295,12 @@ class Link:
                     msg = self._queue.popleft() if self._queue else None
                 if msg is None:
                     break
-                await ws.send(wire.encode_car_message(msg))
+                try:
+                    await ws.send(wire.encode_car_message(msg))
+                except ConnectionClosed:
+                    with self._queue_lock:
+                        self._queue.appendleft(msg)  # not sent: it goes out on the next connection
+                    raise
                 self.stats.messages_sent += 1
             acked = self.spool.stats().acked_upto
             room = self.config.max_in_flight - max(0, sent_upto - acked)

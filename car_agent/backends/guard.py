@@ -145,7 +145,8 @@ class GuardedBackend:
             return
         now = self._now()
         beat = self._heartbeat()
-        if beat is None or now - beat > self.heartbeat_timeout_s:
+        # Trip two check periods early, so that the stop lands within the timeout despite thread scheduling.
+        if beat is None or now - beat > self.heartbeat_timeout_s - 2 * self._check_every_s:
             age = "never" if beat is None else f"{now - beat:.2f} s"
             self.trip(f"watchdog: no server heartbeat ({age})")
             return

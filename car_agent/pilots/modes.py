@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from car_agent.core import STOP, Command, Observation, Pilot
@@ -28,6 +29,7 @@ class Decision:
     mode: Mode
     pilot: Command  # the output of the pilot that decided (the model's when it runs in shadow)
     label: float | None
+    pose: tuple[float, float, float] | None = None  # x, y, yaw at capture, where the backend knows it
 
 
 class ModePilot:
@@ -42,11 +44,15 @@ class ModePilot:
         teacher: Pilot | None = None,
         label_from_teacher: bool = False,
         mode: Mode = "user",
+        pose: Callable[[], tuple[float, float, float] | None] | None = None,
         keep_decisions: int = 256,
     ) -> None:
         self.remote = remote
         self.teacher = teacher
         self.label_from_teacher = label_from_teacher and teacher is not None
+        # a teacher's label(obs) gives its steering without counting the command as sent (predictive teacher)
+        self._teacher_label: Callable[[Observation], float] | None = getattr(teacher, "label", None)
+        self._pose = pose
         self.model: OnnxPilot | None = None
         self.throttle = 0.0  # the operator's constant throttle (pilot_steering)
         self.shadow = False
@@ -93,11 +99,18 @@ class ModePilot:
 
     def __call__(self, obs: Observation) -> Command:
         mode, model = self.mode, self.model
+        # the pilot runs right after the frame was read: the pose now is the pose at capture
+        pose = self._pose() if self._pose is not None else None
         label: float | None = None
         teacher_cmd: Command | None = None
-        if self.teacher is not None and (mode == "teacher" or self.label_from_teacher):
+        if self.teacher is not None and mode == "teacher":
             teacher_cmd = self.teacher(obs).clamped()
             label = teacher_cmd.steering
+        elif self.teacher is not None and self.label_from_teacher:
+            if self._teacher_label is not None:
+                label = max(-1.0, min(1.0, float(self._teacher_label(obs))))
+            else:
+                label = self.teacher(obs).clamped().steering
         if mode == "user":
             cmd = self.remote(obs)
             reported = cmd
@@ -116,7 +129,7 @@ class ModePilot:
         else:
             cmd = reported = STOP
         with self._lock:
-            self._decisions[obs.seq] = Decision(mode, reported, label)
+            self._decisions[obs.seq] = Decision(mode, reported, label, pose)
             while len(self._decisions) > self._keep:
                 self._decisions.popitem(last=False)
         return cmd

@@ -118,7 +118,12 @@ def test_dropped_link_stops_the_car_within_half_a_second_and_needs_re_arming() -
         server.wait_for(lambda: len(server.log.hellos) >= 2 or None, timeout=5.0, what="reconnect")
         time.sleep(0.2)
         assert backend.last() == Command(0.0, 0.0)  # link back, but not re-armed
-        report = next(m for m in server.log.texts if isinstance(m, wire.Event) and m.kind == "watchdog")
+        report = server.wait_for(
+            lambda: next(
+                (m for m in server.log.texts if isinstance(m, wire.Event) and m.kind == "watchdog"), None
+            ),
+            what="watchdog event",
+        )
         assert "heartbeat" in report.detail
         ack = server.command(wire.Arm(), "re-arm")
         assert ack.ok
