@@ -1,0 +1,154 @@
+"""`drivelab car`: run the car agent (simulated or Donkey hardware) against a drivelab server.
+
+Only the standard library is imported at module level; the agent, backends and onnxruntime load when the
+command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+from typing import Any
+
+log = logging.getLogger("car_agent.cli")
+
+MODES = ("user", "teacher", "pilot_steering", "pilot")
+
+
+def add_commands(subparsers: Any) -> None:
+    """Add `car` to the drivelab command."""
+    p = subparsers.add_parser(
+        "car",
+        help="run a car agent (simulated or Donkey hardware) connected to a drivelab server",
+        description=(
+            "Run the car agent: camera -> pilot -> actuators at --hz, streaming every frame to the server "
+            "and taking its commands. The car stops by itself when the server's heartbeat is missing for "
+            "--heartbeat-timeout seconds and stays stopped until the operator re-arms it."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--server", required=True, help="server base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument(
+        "--token",
+        default=os.environ.get("DRIVELAB_CAR_TOKEN"),
+        help="this car's token (shown by the server; default: $DRIVELAB_CAR_TOKEN)",
+    )
+    p.add_argument(
+        "--backend", choices=["sim", "donkey"], default="sim", help="simulated car or Donkey hardware"
+    )
+    p.add_argument("--car-id", default=None, help="car id (default: sim-1 for sim, the host name for donkey)")
+    p.add_argument("--hz", type=float, default=20.0, help="drive loop rate")
+    p.add_argument(
+        "--mode", choices=MODES, default=None, help="start mode (default: teacher for sim, else user)"
+    )
+    p.add_argument(
+        "--throttle", type=float, default=0.3, help="operator's constant throttle (pilot_steering)"
+    )
+    arm = p.add_mutually_exclusive_group()
+    arm.add_argument("--arm", dest="arm", action="store_true", default=None, help="arm once the link is up")
+    arm.add_argument("--no-arm", dest="arm", action="store_false", help="wait for the operator to arm")
+    p.add_argument("--heartbeat-timeout", type=float, default=0.5, help="seconds without heartbeat -> stop")
+    p.add_argument("--model", default=None, help="model artifact folder or .zip to load at start")
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of streamed frames")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (testing)")
+    sim = p.add_argument_group("simulated car (--backend sim)")
+    sim.add_argument("--track", default="tartu17", help="built-in track name or track JSON file")
+    sim.add_argument("--seed", type=int, default=0, help="simulator seed")
+    sim.add_argument("--speed", default="fast", help="teacher speed plan (a regime name or m/s)")
+    donkey = p.add_argument_group("Donkey car (--backend donkey)")
+    donkey.add_argument("--donkey-config", default="donkey.toml", help="calibration/camera settings file")
+    p.add_argument("--json", action="store_true", help="print the drive-loop figures as JSON at exit")
+    p.set_defaults(func=run_car)
+
+
+def run_car(args: argparse.Namespace) -> int:
+    """Build and run the agent until SIGINT/SIGTERM (or --max-frames); returns an exit code."""
+    from car_agent.agent import AgentConfig, CarAgent
+    from car_agent.core import CarBackend, Clock, Pilot
+    from car_agent.link import LinkConfig, LinkError, car_ws_url
+    from car_agent.pilots.modes import ModePilotError
+    from car_agent.pilots.onnx import ModelLoadError, load_model_dir
+
+    if not args.token:
+        print("drivelab car: --token (or $DRIVELAB_CAR_TOKEN) is required", file=sys.stderr)
+        return 2
+    try:
+        car_ws_url(args.server, args.token)
+    except LinkError as exc:
+        print(f"drivelab car: {exc}", file=sys.stderr)
+        return 2
+    is_sim = args.backend == "sim"
+    teacher: Pilot | None = None
+    clock: Clock | None = None
+    events = pose = None
+    backend: CarBackend
+    try:
+        if is_sim:
+            from car_agent.sim import SimConfig, SimError, make_sim
+
+            try:
+                car = make_sim(SimConfig(track=args.track, seed=args.seed), realtime=True, speed=args.speed)
+            except (SimError, ValueError) as exc:
+                print(f"drivelab car: simulator: {exc}", file=sys.stderr)
+                return 2
+            backend, clock, teacher, events = car.backend, car.clock, car.teacher, car.drain_events
+            physics = car.sim.car
+
+            def pose() -> tuple[float, float, float]:
+                return (physics.x, physics.y, physics.yaw)
+
+        else:
+            from car_agent.backends.donkey import DonkeyError, open_donkey
+
+            try:
+                backend = open_donkey(args.donkey_config)
+            except DonkeyError as exc:
+                print(f"drivelab car: donkey: {exc}", file=sys.stderr)
+                return 2
+        config = AgentConfig(
+            car_id=args.car_id or ("sim-1" if is_sim else socket.gethostname().split(".")[0]),
+            backend=args.backend,
+            hz=args.hz,
+            mode=args.mode or ("teacher" if is_sim else "user"),
+            throttle=args.throttle,
+            armed_at_start=is_sim if args.arm is None else args.arm,
+            heartbeat_timeout_s=args.heartbeat_timeout,
+            jpeg_quality=args.jpeg_quality,
+        )
+        agent = CarAgent(
+            config,
+            backend,
+            LinkConfig(server=args.server, token=args.token),
+            teacher=teacher,
+            label_from_teacher=is_sim,
+            events=events,
+            pose=pose,
+            clock=clock,
+        )
+        if args.model:
+            agent.pilot.swap_model(load_model_dir(args.model))
+    except (ValueError, ModelLoadError, ModePilotError) as exc:
+        print(f"drivelab car: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    log.info("car %s (%s, boot %s) -> %s", config.car_id, args.backend, agent.boot_id, args.server)
+    stats = agent.run(stop, max_frames=args.max_frames)
+    summary = {
+        **stats.summary(),
+        "spool": vars(agent.spool.stats()),
+        "link_connects": agent.link.stats.connects,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        log.info("drive loop: %s", summary)
+    return 0
