@@ -79,9 +79,27 @@ class LiveStack:
         r.raise_for_status()
         return r.json()
 
-    def car(self) -> dict[str, Any]:
-        car: dict[str, Any] = self.get(f"/api/cars/{self.car_id}")
+    def car(self, car_id: str | None = None) -> dict[str, Any]:
+        """The server's CarPublic of car_id (default: the stack's car)."""
+        car: dict[str, Any] = self.get(f"/api/cars/{car_id or self.car_id}")
         return car
+
+    def start_car(self, car_id: str) -> subprocess.Popen[bytes]:
+        """Start `drivelab car --backend sim` as car_id; return once the server has its frames."""
+        token = self.post(f"/api/cars/{car_id}/token")["token"]
+        cmd = _drivelab("car", "--server", self.base_url, "--token", token, "--backend", "sim")
+        proc = _spawn([*cmd, "--car-id", car_id], self.log_dir / f"car-{car_id}.log")
+        self.procs.append(proc)
+        _wait(
+            self,
+            f"frames from {car_id}",
+            lambda: (c := self.car(car_id))["connected"] and c["last_seq"] is not None,
+        )
+        return proc
+
+    def stop_car(self, proc: subprocess.Popen[bytes]) -> None:
+        stop_process(proc)
+        self.procs.remove(proc)
 
     def command(self, body: dict[str, Any]) -> None:
         """Send a car command over REST and require the car's ack (tests put the car in a known state)."""
@@ -141,16 +159,7 @@ def start_stack(root: Path, car_id: str = CAR_ID) -> LiveStack:
             stack, "server health", lambda: httpx.get(f"{base_url}/api/health", timeout=1).status_code == 200
         )
         stack.operator_token = json.loads((data_dir / "tokens.json").read_text())["operator"]
-        car_token = stack.post(f"/api/cars/{car_id}/token")["token"]
-        car_cmd = _drivelab(
-            "car", "--server", base_url, "--token", car_token, "--backend", "sim", "--car-id", car_id
-        )
-        stack.procs.append(_spawn(car_cmd, log_dir / "car.log"))
-        _wait(
-            stack,
-            "frames from the car",
-            lambda: stack.car()["connected"] and stack.car()["last_seq"] is not None,
-        )
+        stack.start_car(car_id)
     except BaseException:
         stack.stop()
         raise
