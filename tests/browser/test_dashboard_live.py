@@ -195,3 +195,31 @@ def test_several_cars_get_one_card_each_and_estop_all_stops_every_one(page: Any,
     # The server keeps the card of a car that went away, marked offline.
     expect(sim2.get_by_test_id("car-link")).to_have_text("car offline")
     expect(card_of(page, stack.car_id).get_by_test_id("car-link")).to_have_text("car online")
+
+
+# The Gamepad API is the hardware seam: this stands in for a Logitech F710 (XInput, standard mapping).
+FAKE_GAMEPAD_JS = """
+window.__pad = {
+  id: 'Logitech Gamepad F710 (STANDARD GAMEPAD Vendor: 046d Product: c21f)', index: 0, connected: true,
+  mapping: 'standard', timestamp: 0, axes: [0, 0, 0, 0],
+  buttons: Array.from({ length: 17 }, () => ({ pressed: false, touched: false, value: 0 })),
+};
+Object.defineProperty(Navigator.prototype, 'getGamepads', { value: () => [window.__pad, null, null, null] });
+"""
+
+
+def test_gamepad_drives_in_user_mode_and_b_stops(page: Any, stack: LiveStack) -> None:
+    from playwright.sync_api import expect
+
+    page.add_init_script(FAKE_GAMEPAD_JS)
+    card = open_dashboard(page, stack)
+    expect(page.get_by_test_id("input-state")).to_contain_text("gamepad: Logitech Gamepad F710")
+    page.get_by_test_id("max-drive-throttle").fill("0.5")
+    # Left stick hard left, right trigger fully pressed.
+    page.evaluate("window.__pad.axes[0] = -1; window.__pad.buttons[7].value = 1")
+    wait_number(page, card, "applied-steering", ">", 0.9)
+    wait_number(page, card, "applied-throttle", ">", 0.4)
+    page.evaluate("window.__pad.buttons[1].pressed = true; window.__pad.buttons[1].value = 1")
+    expect(card.get_by_test_id("estop-state")).to_have_text("E-STOPPED")
+    expect(card.get_by_test_id("applied-throttle")).to_have_text("0.00")
+    assert stack.car()["estopped"] is True

@@ -186,3 +186,54 @@ def test_fragment_token_is_stored_and_stripped(page: Any, static_web: StaticServ
     expect(page.get_by_role("dialog", name="Operator token")).to_be_hidden()
     # The static server has no websocket endpoint: the dashboard says so instead of failing silently.
     expect(page.get_by_test_id("ws-state")).to_have_attribute("data-state", "closed")
+
+
+DRIVE_CONTROLLER_JS = """
+async ({ canDrive }) => {
+  const { DriveController } = await import('/js/driving.js');
+  const win = new EventTarget();
+  const sent = [], stops = [];
+  const ctrl = new DriveController({
+    getTarget: () => 'car-a', canDrive: () => canDrive,
+    sendDrive: (carId, c) => sent.push([carId, c.steering, c.throttle]),
+    estopAll: (source) => stops.push(source), getMaxThrottle: () => 0.5, onInputState: () => {},
+  }, { win, nav: { getGamepads: () => [] } });
+  ctrl.start();
+  clearInterval(ctrl.timer);  // the test ticks by hand
+  const key = (type, code, extra = {}) => {
+    const init = { code, key: code === 'Space' ? ' ' : code, cancelable: true, ...extra };
+    const ev = new KeyboardEvent(type, init);
+    win.dispatchEvent(ev);
+    return ev.defaultPrevented;
+  };
+  const ticks = (n) => { for (let i = 0; i < n; i++) ctrl.tick(); };
+  ticks(3);
+  const idle = sent.length;
+  key('keydown', 'ArrowUp');
+  ticks(4);
+  const held = sent.length;
+  key('keyup', 'ArrowUp');
+  ticks(10);
+  const spacePrevented = key('keydown', 'Space');
+  key('keydown', 'Space', { repeat: true });
+  const spaceUpPrevented = key('keyup', 'Space');
+  ctrl.stop();
+  return { idle, held, sent, stops, spacePrevented, spaceUpPrevented };
+}
+"""
+
+
+def test_drive_controller_sends_while_held_then_five_stops(modules: Any) -> None:
+    out = modules.evaluate(DRIVE_CONTROLLER_JS, {"canDrive": True})
+    assert out["idle"] == 0, "nothing is sent while no input is active"
+    assert out["held"] == 4
+    assert out["sent"][:4] == [["car-a", 0, 0.5]] * 4
+    assert out["sent"][4:] == [["car-a", 0, 0]] * 5, "five centred zero-throttle commands after release"
+    assert out["stops"] == ["space bar"], "space e-stops once; auto-repeat is ignored"
+    assert out["spacePrevented"] is True and out["spaceUpPrevented"] is True
+
+
+def test_drive_controller_sends_nothing_unless_the_car_is_in_user_mode(modules: Any) -> None:
+    out = modules.evaluate(DRIVE_CONTROLLER_JS, {"canDrive": False})
+    assert out["sent"] == []
+    assert out["stops"] == ["space bar"], "the space bar stops cars in every mode"
