@@ -27,7 +27,7 @@ class CarParams:
     wheelbase: float = 0.26  # m; Donkey S1 / f1tenth-class 1:10 chassis
     body_length: float = 0.30  # m; the body is what hits the track edge
     body_width: float = 0.19  # m
-    max_steer_deg: float = 24.0  # wheel angle at |steering| = 1: turning diameter ~1.17 m (< 1.4 m, paper)
+    max_steer_deg: float = 26.0  # wheel angle at |steering| = 1: outer-wheel turning diameter 1.36 m (< 1.4)
     servo_tau: float = 0.06  # s; first-order servo lag
     servo_slew: float = 6.0  # rad/s; slew limit of the wheel angle (a standard 0.17 s/60 deg servo)
     servo_jitter: float = 0.002  # rad; std of per-step servo noise (seeded)
@@ -46,7 +46,7 @@ class CarParams:
     battery_full: float = 8.4  # V; 2S LiPo open-circuit voltage at full charge
     battery_empty: float = 7.0  # V; open-circuit voltage at the end of the usable charge
     battery_sag: float = 0.25  # V of sag at full throttle (internal resistance)
-    battery_drain: float = 3.6e-4  # charge fraction per second at full effective throttle (~46 min to empty)
+    battery_drain: float = 9.0e-4  # charge fraction per second at full effective throttle (~18 min to empty)
     battery_idle_drain: float = 1.0e-5  # charge fraction per second for the computer, servo and ESC
     start_charge: float = 1.0  # initial state of charge in [0, 1]
     motor_heat_rate: float = 0.19  # K/s at full effective throttle
@@ -91,6 +91,7 @@ class CarPhysics:
         "_rng",
         "delta",
         "p",
+        "reverse_armed",
         "soc",
         "temp_rise",
         "v",
@@ -109,6 +110,7 @@ class CarPhysics:
         self.delta = 0.0  # rad, front wheel angle, > 0 left
         self.soc = params.start_charge
         self.temp_rise = 0.0  # K above ambient
+        self.reverse_armed = False  # a hobby ESC reverses only after the throttle returned to neutral at rest
 
     def place(self, x: float, y: float, yaw: float) -> None:
         """Put the car at rest at a pose, wheels straight (the reset after a wall hit)."""
@@ -119,7 +121,7 @@ class CarPhysics:
     def copy_state_from(self, other: CarPhysics) -> None:
         """Load another car's kinematic and energy state (for forward prediction without noise)."""
         self.x, self.y, self.yaw, self.v, self.delta = other.x, other.y, other.yaw, other.v, other.delta
-        self.soc, self.temp_rise = other.soc, other.temp_rise
+        self.soc, self.temp_rise, self.reverse_armed = other.soc, other.temp_rise, other.reverse_armed
 
     def speed_scale(self, effective_throttle: float = 0.0) -> float:
         """Free speed relative to a full, cold battery: terminal voltage / full voltage x heating loss."""
@@ -156,8 +158,9 @@ class CarPhysics:
             v = target + (v - target) * self._a_motor
         elif throttle < -db:
             ue = (-throttle - db) / (1.0 - db)
-            if v > 0.02:
+            if v > 0.02 or not self.reverse_armed:
                 v = max(0.0, v - p.brake_decel * ue * dt)
+                ue = 0.0
             else:
                 target = -ue * p.reverse_scale * p.free_speed * self.speed_scale(ue)
                 v = target + (v - target) * self._a_motor
@@ -165,6 +168,10 @@ class CarPhysics:
             v = max(0.0, v - p.coast_decel * dt)
         elif v < 0.0:
             v = min(0.0, v + p.coast_decel * dt)
+        if throttle > db:
+            self.reverse_armed = False
+        elif throttle >= -db and abs(v) < 0.02:
+            self.reverse_armed = True
         # Cornering: kinematic curvature with understeer, capped by the friction limit (slides wide beyond).
         kappa = math.tan(self.delta) / p.wheelbase / (1.0 + p.understeer_gradient * v * v)
         a_lat = v * v * abs(kappa)

@@ -40,7 +40,7 @@ class SpeedPlan:
 REGIMES: dict[str, SpeedPlan] = {
     "slow": SpeedPlan(0.70),
     "fast": SpeedPlan(1.14),
-    "expert": SpeedPlan(2.2, profile=True, lat_accel=4.0),
+    "expert": SpeedPlan(2.2, profile=True, lat_accel=4.25),
 }
 
 
@@ -67,6 +67,7 @@ class Teacher:
         latency_s: float = 0.0,
         lookahead: float = 0.25,
         lookahead_gain: float = 0.25,
+        fixed_throttle: float | None = None,
         name: str = "teacher",
     ) -> None:
         self.sim = sim
@@ -74,6 +75,9 @@ class Teacher:
         self.predictive = predictive
         self.latency_s = latency_s  # expected capture -> apply time (compute + artificial delay)
         self.lookahead, self.lookahead_gain = lookahead, lookahead_gain
+        # A constant throttle instead of the speed plan: the paper's setup, where lap times drift as the
+        # battery drains and the motor heats.
+        self.fixed_throttle = fixed_throttle
         self.name = name
         p = sim.params
         self._p = p
@@ -125,7 +129,10 @@ class Teacher:
         kappa = 2.0 * local_y / max(dx * dx + dy * dy, 1e-6)
         delta = math.atan(kappa * p.wheelbase * (1.0 + p.understeer_gradient * v * v))
         steering = max(-1.0, min(1.0, delta / p.max_steer))
-        throttle = self._throttle(self.target_speed(sim.progress, car.v), car.v, record)
+        if self.fixed_throttle is not None:
+            throttle = self.fixed_throttle
+        else:
+            throttle = self._throttle(self.target_speed(sim.progress, car.v), car.v, record)
         cmd = Command(steering, throttle)
         if record:
             self._sent.append((capture_time + self.latency_s, cmd))
@@ -141,7 +148,9 @@ class Teacher:
         ue = (target + p.motor_tau * (p.rolling_decel + p.aero_drag * target * target)) / (
             p.free_speed * scale
         )
-        integral = min(0.15, max(-0.15, self._integral + 0.02 * err))
+        integral = self._integral
+        if abs(err) < 0.2:  # conditional integration: no wind-up while accelerating from rest
+            integral = min(0.15, max(-0.15, integral + 0.02 * err))
         if record:
             self._integral = integral
         ue = ue + 0.35 * err + integral

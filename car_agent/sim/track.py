@@ -108,8 +108,10 @@ def parse_segments(raw: Any, where: str) -> list[Segment]:
 class Track:
     """A closed track: centreline samples every 1 cm, width, turns, room walls and a nearest-point grid."""
 
-    def __init__(self, name: str, width: float, segments: list[Segment], room_margin: float = 1.0) -> None:
-        where = f"track {name!r}"
+    def __init__(
+        self, name: str, width: float, segments: list[Segment], room_margin: float = 1.0, where: str = ""
+    ) -> None:
+        where = f"{where}: track {name!r}" if where else f"track {name!r}"
         if not (0.2 <= width <= 5.0):
             raise TrackError(f"{where}: 'width' must be within [0.2, 5] m, got {width}")
         if not (0.3 <= room_margin <= 10.0):
@@ -209,6 +211,7 @@ class Track:
         self._cl = np.cos(self.heading).tolist()
         self._sl = np.sin(self.heading).tolist()
         self._hl = self.heading.tolist()
+        self._kl = self.curvature.tolist()
 
     # --- queries --------------------------------------------------------------------------------------------
     def locate(self, x: float, y: float) -> tuple[float, float, float]:
@@ -217,12 +220,16 @@ class Track:
         gi = min(max(int((x - r.xmin) / GRID_RES + 0.5), 0), self.grid_w - 1)
         gj = min(max(int((y - r.ymin) / GRID_RES + 0.5), 0), self.grid_h - 1)
         i = self._nearest_list[gj][gi]
+        n = len(self._xl)
+        c, s = self._cl[i], self._sl[i]
+        # One refinement: the grid cell's sample may be a centimetre or two off along the track.
+        i = (i + round(((x - self._xl[i]) * c + (y - self._yl[i]) * s) / self.step)) % n
         dx, dy = x - self._xl[i], y - self._yl[i]
         c, s = self._cl[i], self._sl[i]
         along = dx * c + dy * s
         lateral = -dx * s + dy * c
         prog = (i * self.step + along) % self.length
-        return prog, lateral, self._hl[i]
+        return prog, lateral, self._hl[i] + self._kl[i] * along
 
     def pose_at(self, s: float) -> tuple[float, float, float]:
         """Centreline (x, y, heading) at progress s (wraps)."""
@@ -292,7 +299,7 @@ def track_from_spec(spec: Any, where: str = "track spec") -> Track:
         raise TrackError(f"{where}: 'name' must be a non-empty string")
     width = _num(spec, "width", where)
     margin = _num(spec, "room_margin", where) if "room_margin" in spec else 1.0
-    return Track(name, width, parse_segments(spec.get("segments"), where), margin)
+    return Track(name, width, parse_segments(spec.get("segments"), where), margin, where)
 
 
 def load_track_file(path: str | Path) -> Track:

@@ -1,0 +1,145 @@
+"""SimBackend and clocks through the car agent's DriveLoop: the delay pipeline as the paper's car has it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from car_agent.core import STOP, Command, Observation
+from car_agent.drive import DelayConfig, DriveLoop, StepRecord
+from car_agent.sim import SimBackend, SimClosedError, SimConfig, Simulator, VirtualClock, make_sim
+
+NO_EFFECTS = SimConfig().with_effects(False)
+
+
+def _constant(cmd: Command):  # type: ignore[no-untyped-def]
+    return lambda obs: cmd
+
+
+def test_backend_contract() -> None:
+    sim = Simulator(NO_EFFECTS)
+    backend = SimBackend(sim)
+    assert backend.apply(Command(3.0, float("inf"))) == Command(1.0, 0.0)
+    backend.stop()
+    backend.stop()  # safe any number of times
+    assert sim.actuator == STOP and sim.pending() == []
+    backend.close()
+    with pytest.raises(SimClosedError):
+        backend.read()
+
+
+def test_virtual_clock_steps_the_physics() -> None:
+    sim = Simulator(NO_EFFECTS)
+    clock = VirtualClock(sim)
+    clock.sleep_until(0.5)
+    assert clock.now() == 0.5 and sim.physics_time == pytest.approx(0.5)
+    clock.sleep_until(0.2)  # the past: no-op
+    assert clock.now() == 0.5
+
+
+@pytest.mark.parametrize(
+    ("delay_ms", "hz"), [(0, 20.0), (26, 20.0), (50, 1 / 0.074), (100, 1 / 0.124), (200, 1 / 0.224)]
+)
+def test_one_frame_at_a_time_decision_rate_falls_with_delay(delay_ms: float, hz: float) -> None:
+    """Donkey's loop: the next frame is taken when the pilot is free: 1 / max(50 ms, 24 ms + delay)."""
+    car = make_sim(NO_EFFECTS)
+    delay = DelayConfig(artificial_delay_s=delay_ms / 1000, compute="nominal")
+    stats = DriveLoop(car.backend, _constant(Command(0.0, 0.0)), car.clock, delay=delay).run(until=6.0)
+    summary = stats.summary()
+    assert summary["decision_hz"] == pytest.approx(hz, rel=0.03)
+    assert summary["latency_ms_p50"] == pytest.approx(24.0 + delay_ms, abs=1e-6)
+
+
+def test_pipelined_keeps_20_hz_and_only_latency_grows() -> None:
+    car = make_sim(NO_EFFECTS)
+    delay = DelayConfig(artificial_delay_s=0.2, compute="nominal", pipelined=True)
+    summary = DriveLoop(car.backend, _constant(STOP), car.clock, delay=delay).run(until=6.0).summary()
+    assert summary["decision_hz"] == pytest.approx(20.0, rel=0.05)
+    assert summary["latency_ms_p50"] == pytest.approx(224.0, abs=1e-6)
+
+
+def test_command_reaches_the_actuators_after_compute_delay_and_transport() -> None:
+    """A frame captured at T: its command is at the servo at T + compute + artificial + actuator delay."""
+    car = make_sim(NO_EFFECTS)
+    sim = car.sim
+    seen: list[tuple[float, Command]] = []
+    last = [STOP]
+    step = sim.step_to
+
+    def watched_step_to(t: float) -> None:  # record when the actuator command changes, at physics resolution
+        while sim.time < t - 1e-12:
+            step(min(t, sim.physics_time + sim.params.dt))
+            if sim.actuator != last[0]:
+                last[0] = sim.actuator
+                seen.append((sim.physics_time - sim.params.dt, sim.actuator))  # active from that step's start
+
+    sim.step_to = watched_step_to  # type: ignore[method-assign]
+    captures: list[float] = []
+
+    def pilot(obs: Observation) -> Command:
+        captures.append(obs.capture_time)
+        return Command(0.1 * len(captures), 0.0)
+
+    delay = DelayConfig(artificial_delay_s=0.05, compute="nominal", nominal_compute_s=0.024)
+    DriveLoop(car.backend, pilot, car.clock, delay=delay).run(max_frames=4)  # the 4th is cut by stop()
+    expected = [t + 0.024 + 0.05 + sim.params.actuator_delay for t in captures[:3]]
+    got = [t for t, c in seen if c.steering > 0]
+    assert len(got) == 3
+    for want, t in zip(expected, got, strict=True):
+        assert want - 1e-9 <= t < want + sim.params.dt + 1e-9  # at the next physics step
+
+
+def test_same_seed_same_run_through_the_loop() -> None:
+    def run() -> tuple[list[float], bytes]:
+        car = make_sim(SimConfig(seed=5), speed="expert")
+        frames: list[bytes] = []
+
+        def sink(record: StepRecord) -> None:
+            frames.append(record.obs.image.tobytes())
+
+        DriveLoop(
+            car.backend, car.teacher, car.clock, delay=DelayConfig(compute="nominal"), sinks=[sink]
+        ).run(until=4.0)
+        t = car.sim.truth()
+        return [t.x, t.y, t.yaw, t.speed], b"".join(frames)
+
+    (pose_a, frames_a), (pose_b, frames_b) = run(), run()
+    assert pose_a == pose_b and frames_a == frames_b
+
+
+class ManualClock:
+    """A real-time clock the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+def test_realtime_mode_follows_the_wall_clock() -> None:
+    clock = ManualClock()
+    sim = Simulator(NO_EFFECTS)
+    backend = SimBackend(sim, realtime=True, clock=clock)
+    first = backend.read()
+    assert first.capture_time == 100.0
+    backend.apply(Command(0.0, 0.5))
+    clock.t += 0.8
+    obs = backend.read()
+    assert obs.capture_time == pytest.approx(100.8)
+    assert sim.time == pytest.approx(0.8) and sim.car.v > 0.5
+    assert backend.to_sim_time(obs.capture_time) == pytest.approx(0.8)
+
+
+def test_teacher_label_does_not_disturb_its_prediction() -> None:
+    car = make_sim(NO_EFFECTS, speed="fast", predictive=True, latency_s=0.124)
+    obs = car.backend.read()
+    label = car.teacher.label(obs)
+    cmd = car.teacher(obs)
+    assert math.isclose(label, cmd.steering) and len(car.teacher._sent) == 1
+    assert np.isfinite(cmd.throttle)
