@@ -296,6 +296,8 @@ class CarAgent:
             self.guard.close_watchdog()
             self.guard.stop()
             self.streamer.close()
+            if not self.link.flush(1.0):
+                log.warning("%d frame(s) not acknowledged at exit", len(self.spool))
             self.link.close()
             self.guard.backend.close()
 

@@ -31,7 +31,6 @@ def add_commands(subparsers: Any) -> None:
             "and taking its commands. The car stops by itself when the server's heartbeat is missing for "
             "--heartbeat-timeout seconds and stays stopped until the operator re-arms it."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--server", required=True, help="server base URL, e.g. http://127.0.0.1:8000")
     p.add_argument(
@@ -43,7 +42,7 @@ def add_commands(subparsers: Any) -> None:
         "--backend", choices=["sim", "donkey"], default="sim", help="simulated car or Donkey hardware"
     )
     p.add_argument("--car-id", default=None, help="car id (default: sim-1 for sim, the host name for donkey)")
-    p.add_argument("--hz", type=float, default=20.0, help="drive loop rate")
+    p.add_argument("--hz", type=float, default=20.0, help="drive loop rate in Hz (default 20)")
     p.add_argument(
         "--mode", choices=MODES, default=None, help="start mode (default: teacher for sim, else user)"
     )
@@ -51,18 +50,41 @@ def add_commands(subparsers: Any) -> None:
         "--throttle", type=float, default=0.3, help="operator's constant throttle (pilot_steering)"
     )
     arm = p.add_mutually_exclusive_group()
-    arm.add_argument("--arm", dest="arm", action="store_true", default=None, help="arm once the link is up")
-    arm.add_argument("--no-arm", dest="arm", action="store_false", help="wait for the operator to arm")
-    p.add_argument("--heartbeat-timeout", type=float, default=0.5, help="seconds without heartbeat -> stop")
+    arm.add_argument(
+        "--arm",
+        dest="arm",
+        action="store_true",
+        default=None,
+        help="arm once the link is up (default for sim)",
+    )
+    arm.add_argument(
+        "--no-arm", dest="arm", action="store_false", help="wait for the operator to arm (default for donkey)"
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        default=0.5,
+        help="seconds without a server heartbeat before the car stops (default 0.5)",
+    )
     p.add_argument("--model", default=None, help="model artifact folder or .zip to load at start")
-    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of streamed frames")
+    p.add_argument(
+        "--jpeg-quality", type=int, default=90, help="JPEG quality of streamed frames (default 90)"
+    )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (testing)")
     sim = p.add_argument_group("simulated car (--backend sim)")
-    sim.add_argument("--track", default="tartu17", help="built-in track name or track JSON file")
-    sim.add_argument("--seed", type=int, default=0, help="simulator seed")
-    sim.add_argument("--speed", default="fast", help="teacher speed plan (a regime name or m/s)")
+    sim.add_argument(
+        "--track", default="tartu17", help="built-in track name or track JSON file (default tartu17)"
+    )
+    sim.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    sim.add_argument(
+        "--speed", default="fast", help="teacher speed plan: a regime name or m/s (default fast)"
+    )
     donkey = p.add_argument_group("Donkey car (--backend donkey)")
-    donkey.add_argument("--donkey-config", default="donkey.toml", help="calibration/camera settings file")
+    donkey.add_argument(
+        "--donkey-config",
+        default="donkey.toml",
+        help="calibration and camera settings TOML (default donkey.toml)",
+    )
     p.add_argument("--json", action="store_true", help="print the drive-loop figures as JSON at exit")
     p.set_defaults(func=run_car)
 

@@ -126,6 +126,7 @@ class Link:
         self._thread: threading.Thread | None = None
         self._ws: ClientConnection | None = None
         self._connected_at = 0.0
+        self._hold_until = 0.0
         self._beat_seen = asyncio.Event()
 
     # ---- called from any thread -------------------------------------------------------------------------
@@ -144,6 +145,14 @@ class Link:
         if self._thread is not None:
             self._thread.join(timeout)
 
+    def flush(self, timeout: float = 1.0) -> bool:
+        """Wait (at most `timeout`) until every spooled frame is acknowledged; False if some remain."""
+        deadline = time.monotonic() + timeout
+        while len(self.spool) and self.connected and time.monotonic() < deadline:
+            self._poke()
+            time.sleep(0.01)
+        return len(self.spool) == 0
+
     def send(self, msg: wire.CarTextMessage) -> bool:
         """Queue a text message (kept across reconnects); False when the queue was full and it was dropped."""
         with self._queue_lock:
@@ -158,8 +167,9 @@ class Link:
         """Tell the link that the spool holds new frames."""
         self._poke()
 
-    def drop_connection(self) -> None:
-        """Close the current connection abruptly (the link dials again); for fault drills and tests."""
+    def drop_connection(self, hold_s: float = 0.0) -> None:
+        """Abort the connection and stay off the air for `hold_s` before dialling again (fault drills)."""
+        self._hold_until = time.monotonic() + hold_s
         loop, ws = self._loop, self._ws
         if loop is not None and ws is not None:
             loop.call_soon_threadsafe(lambda: ws.transport.abort())
@@ -205,7 +215,7 @@ class Link:
                 self._ws = None
             if self._stopping.is_set():
                 break
-            delay = backoff * random.uniform(0.8, 1.2)
+            delay = max(backoff * random.uniform(0.8, 1.2), self._hold_until - time.monotonic())
             backoff = min(backoff * 2.0, self.config.backoff_max_s)
             assert self._wake is not None
             self._wake.clear()

@@ -1,0 +1,166 @@
+"""The car agent against the real server: streaming the simulated car, commands with acks, spool replay."""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import httpx
+import pytest
+
+from car_agent.sim import SimConfig, make_sim
+from tests.unit.car.carside import FakeBackend
+from tests.unit.car.harness import SteadyTeacher, car_public, car_running, command, wait_until
+
+
+def frames_of(server: Any, session_id: str) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    while True:
+        r = httpx.get(
+            f"{server.base_url}/api/sessions/{session_id}/frames",
+            params={"offset": len(out), "limit": 500},
+            headers=server.headers,
+            timeout=10,
+        )
+        r.raise_for_status()
+        page = r.json()["frames"]
+        if not page:
+            return out
+        out += page
+
+
+def test_simulated_car_streams_teacher_labels_pose_and_latency(live_server: Any) -> None:
+    sim = make_sim(SimConfig(), realtime=True)
+    physics = sim.sim.car
+    with car_running(
+        live_server.base_url,
+        live_server.car_token("sim-7"),
+        sim.backend,
+        car_id="sim-7",
+        backend="sim",
+        mode="teacher",
+        armed_at_start=True,
+        teacher=sim.teacher,
+        label_from_teacher=True,
+        events=sim.drain_events,
+        pose=lambda: (physics.x, physics.y, physics.yaw),
+    ):
+        car = wait_until(
+            lambda: (
+                (c := car_public(live_server.base_url, live_server.headers, "sim-7")) and c["connected"] and c
+            ),
+            what="car connected",
+        )
+        r = httpx.post(
+            f"{live_server.base_url}/api/sessions", json={"car_id": "sim-7"}, headers=live_server.headers
+        )
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        wait_until(
+            lambda: (
+                (car_public(live_server.base_url, live_server.headers, "sim-7") or {})
+                .get("recording", {})
+                .get("frames", 0)
+                >= 30
+            ),
+            what="30 recorded frames",
+        )
+        httpx.post(
+            f"{live_server.base_url}/api/sessions/{sid}/stop", headers=live_server.headers
+        ).raise_for_status()
+    assert car["backend"] == "sim" and car["mode"] == "teacher"
+    frames = frames_of(live_server, sid)
+    assert len(frames) >= 30
+    seqs = [f["seq"] for f in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # contiguous, no duplicates
+    last = frames[-1]
+    assert last["mode"] == "teacher" and last["label"] is not None and last["label"] == last["pilot_steering"]
+    assert last["pose"] is not None and last["speed"] is not None
+    assert last["latency_ms"] is not None and 0.0 <= last["latency_ms"] < 100.0
+    assert last["throttle"] > 0.0  # armed: the teacher drives
+    gaps = sorted(b["capture_time"] - a["capture_time"] for a, b in itertools.pairwise(frames))
+    assert 0.04 < gaps[len(gaps) // 2] < 0.06  # 20 Hz on the car clock
+    offsets = [f["wall_time"] - f["capture_time"] for f in frames]
+    assert max(offsets) - min(offsets) < 0.05  # one clock-offset estimate maps car time to wall time
+
+
+def test_commands_round_trip_with_acks(live_server: Any) -> None:
+    backend = FakeBackend()
+    with car_running(
+        live_server.base_url, live_server.car_token("car-c"), backend, car_id="car-c", teacher=SteadyTeacher()
+    ):
+        wait_until(
+            lambda: (car_public(live_server.base_url, live_server.headers, "car-c") or {}).get("connected"),
+            what="connected",
+        )
+        base, hdr = live_server.base_url, live_server.headers
+        assert command(base, hdr, "car-c", {"kind": "set_throttle", "throttle": 0.25})["status"] == "acked"
+        assert command(base, hdr, "car-c", {"kind": "set_trim", "steering_trim": 0.03})["status"] == "acked"
+        assert (
+            command(base, hdr, "car-c", {"kind": "set_delay", "artificial_delay_ms": 50})["status"] == "acked"
+        )
+        refused = command(base, hdr, "car-c", {"kind": "set_mode", "mode": "pilot"})
+        assert refused["status"] == "failed" and "model" in (refused["detail"] or "")
+        assert command(base, hdr, "car-c", {"kind": "set_mode", "mode": "teacher"})["status"] == "acked"
+        assert command(base, hdr, "car-c", {"kind": "arm"})["status"] == "acked"
+        wait_until(lambda: backend.last().throttle > 0, what="driving")
+        assert backend.last().steering == pytest.approx(0.23)  # trim added at the actuators
+        car = wait_until(
+            lambda: (
+                (c := car_public(base, hdr, "car-c")) and c["armed"] and c["artificial_delay_ms"] == 50 and c
+            ),
+            what="car state on the server",
+        )
+        assert car["throttle"] == 0.25 and car["steering_trim"] == 0.03 and car["mode"] == "teacher"
+        r = httpx.post(f"{base}/api/cars/car-c/estop", headers=hdr, timeout=10)
+        assert r.json()["status"] == "acked"
+        assert backend.last().throttle == 0.0  # stopped by the time the ack came back
+        bad = httpx.post(
+            f"{base}/api/cars/car-c/commands", json={"kind": "set_throttle", "throttle": "fast"}, headers=hdr
+        )
+        assert bad.status_code == 422
+
+
+def test_spool_replays_across_dropped_links_with_no_loss_and_no_duplicates(live_server: Any) -> None:
+    backend = FakeBackend()
+    with car_running(
+        live_server.base_url, live_server.car_token("car-s"), backend, car_id="car-s", teacher=SteadyTeacher()
+    ) as agent:
+        base, hdr = live_server.base_url, live_server.headers
+        wait_until(lambda: (car_public(base, hdr, "car-s") or {}).get("connected"), what="connected")
+        r = httpx.post(f"{base}/api/sessions", json={"car_id": "car-s"}, headers=hdr)
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        first = agent.link.stats.connects
+        held: list[int] = []
+        for i in range(3):  # the Wi-Fi drops three times while recording, for 0.3 s each
+            up = first + i
+
+            def link_up(up: int = up) -> bool:
+                return agent.link.connected and agent.link.stats.connects == up
+
+            wait_until(link_up, what="link up")
+            n = agent.spool.stats().added
+
+            def more_frames(n: int = n) -> bool:
+                return agent.spool.stats().added >= n + 10
+
+            wait_until(more_frames, what="ten more frames")
+            agent.link.drop_connection(hold_s=0.3)
+            wait_until(lambda: not agent.link.connected, what="link down")
+            wait_until(lambda: len(agent.spool) >= 4, what="frames spooled while off the air")
+            held.append(len(agent.spool))
+        wait_until(
+            lambda: agent.link.stats.connects == first + 3 and agent.link.connected, what="reconnected"
+        )
+        n = agent.spool.stats().added
+        wait_until(lambda: agent.spool.stats().acked_upto >= n + 5, what="acks after the last drop")
+        httpx.post(f"{base}/api/sessions/{sid}/stop", headers=hdr).raise_for_status()
+    assert agent.spool.stats().dropped == 0
+    frames = frames_of(live_server, sid)
+    seqs = [f["seq"] for f in frames]
+    assert len(seqs) == len(set(seqs))  # the server dropped the replayed duplicates
+    assert seqs == list(range(seqs[0], seqs[-1] + 1))  # and lost nothing in between
+    assert len(seqs) >= 35
+    assert {f["segment"] for f in frames} == {agent.boot_id}
+    assert min(held) >= 4  # each outage left frames in the spool, and all of them reached the session
