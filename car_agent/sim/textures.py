@@ -48,17 +48,17 @@ def _floor(track: Track, rng: np.random.Generator) -> np.ndarray:
     ys = r.ymax - (np.arange(rows, dtype=np.float32) + 0.5) * FLOOR_RES
     gx, gy = np.meshgrid(xs, ys)
     # Linoleum: base colour, low-frequency mottling, fine speckle.
-    base = np.array([148, 141, 130], np.float32)
+    base = np.array([122, 117, 108], np.float32)
     mottle = cv2.resize(rng.normal(0, 1, (rows // 40 + 2, cols // 40 + 2)).astype(np.float32), (cols, rows))
     speckle = rng.normal(0, 1, (rows, cols)).astype(np.float32)
-    shade = 1.0 + 0.06 * mottle + 0.03 * speckle
+    shade = 1.0 + 0.04 * mottle + 0.03 * speckle
     seams = (np.abs(((gx + 0.25) % 0.5) - 0.25) < 0.006) | (np.abs(((gy + 0.25) % 0.5) - 0.25) < 0.006)
     shade[seams] *= 0.82
     # Lamp pools: a few soft bright discs from ceiling lamps.
     for _ in range(6):
         lx, ly = rng.uniform(r.xmin + 1, r.xmax - 1), rng.uniform(r.ymin + 1, r.ymax - 1)
         radius = rng.uniform(0.9, 1.6)
-        shade *= 1.0 + 0.28 * np.exp(-((gx - lx) ** 2 + (gy - ly) ** 2) / (2 * radius**2))
+        shade *= 1.0 + 0.18 * np.exp(-((gx - lx) ** 2 + (gy - ly) ** 2) / (2 * radius**2))
     img = np.clip(base[None, None, :] * shade[..., None], 0, 255)
     # Track markings from the nearest-centreline grid (same 1 cm cells).
     nearest = _nearest_for(track, gx, gy)

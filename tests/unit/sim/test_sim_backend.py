@@ -143,3 +143,12 @@ def test_teacher_label_does_not_disturb_its_prediction() -> None:
     cmd = car.teacher(obs)
     assert math.isclose(label, cmd.steering) and len(car.teacher._sent) == 1
     assert np.isfinite(cmd.throttle)
+
+
+def test_realtime_drive_loop_runs_at_20_hz_on_the_wall_clock() -> None:
+    car = make_sim(NO_EFFECTS, realtime=True)
+    start = car.clock.now()
+    stats = DriveLoop(car.backend, car.teacher, car.clock).run(until=start + 0.5)
+    assert 8 <= stats.frames <= 11  # 20 Hz for half a second
+    assert car.sim.time == pytest.approx(car.clock.now() - start, abs=0.06)
+    assert car.sim.car.v > 0.1  # the teacher drove off in real time

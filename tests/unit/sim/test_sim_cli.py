@@ -1,0 +1,55 @@
+"""`drivelab sim drive` and `drivelab sim preview`, run in-process through the drivelab command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+
+from drivelab.cli import main
+
+
+def test_sim_drive_json(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sim", "drive", "--laps", "2", "--speed", "expert", "--no-effects", "--json"])
+    captured = capsys.readouterr()
+    assert code == 0
+    out = json.loads(captured.out)
+    assert [lap["lap"] for lap in out["laps"]] == [1, 2]
+    assert 8.0 < out["lap_time_mean_s"] < 8.7
+    assert out["infractions"] == 0 and out["completed"]
+    assert out["settings"]["speed"] == "expert" and out["loop"]["latency_ms_p50"] == 24.0
+    assert "lap 1/2" in captured.err  # progress on stderr
+
+
+def test_sim_drive_table_with_delay_and_hits(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["sim", "drive", "--laps", "2", "--speed", "2.0", "--delay-ms", "150", "--no-effects", "--quiet"]
+    code = main(argv)
+    out = capsys.readouterr().out
+    assert code == 0
+    assert out.splitlines()[0].split() == ["lap", "time", "(s)", "infractions"]
+    summary = out.splitlines()[-1]
+    assert "infractions" in summary and "latency p50 174.0 ms" in summary
+    assert "infractions 0," not in summary  # 2 m/s with 174 ms latency: spatially far too late
+
+
+def test_bad_arguments_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "drive", "--speed", "warp"]) == 2
+    assert "speed must be slow, fast, expert or a number" in capsys.readouterr().err
+    bad = tmp_path / "t.json"
+    bad.write_text('{"name": "x", "width": 0.7}')
+    assert main(["sim", "drive", "--track", str(bad)]) == 2
+    assert "'segments' must be a non-empty list" in capsys.readouterr().err
+    assert main(["sim", "drive", "--laps", "0"]) == 2
+
+
+def test_sim_preview_writes_pictures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sim", "preview", "--out", str(tmp_path), "--laps", "1", "--speed", "expert", "--json"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    sheet = cv2.imread(out["frames_png"])
+    path = cv2.imread(out["path_png"])
+    assert sheet is not None and sheet.shape[1] > 6 * 320
+    assert path is not None and path.shape[0] > 400 and path.shape[1] > 400
+    assert out["infractions"] == 0
