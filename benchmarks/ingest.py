@@ -139,7 +139,9 @@ async def drive_car(car: WireCar, jpeg: bytes, t_end: float, counter: list[int])
     return seq
 
 
-async def run_level(server: ServerProc, k: int, seconds: float, jpeg: bytes, tokens: dict[str, str]) -> dict:
+async def run_level(
+    server: ServerProc, k: int, seconds: float, jpeg: bytes, tokens: dict[str, str], record: bool = True
+) -> dict:
     headers = {"Authorization": f"Bearer {server.token}"}
     async with httpx.AsyncClient(base_url=server.base, headers=headers, timeout=30) as client:
         ids = [f"bench-{i:03d}" for i in range(k)]
@@ -153,8 +155,10 @@ async def run_level(server: ServerProc, k: int, seconds: float, jpeg: bytes, tok
         ready = asyncio.Event()
         vtask = asyncio.create_task(viewer.run(ready))
         await ready.wait()
-        sessions = await asyncio.gather(*(client.post("/api/sessions", json={"car_id": c}) for c in ids))
-        sids = [r.json()["session_id"] for r in sessions]
+        sids: list[str] = []
+        if record:
+            sessions = await asyncio.gather(*(client.post("/api/sessions", json={"car_id": c}) for c in ids))
+            sids = [r.json()["session_id"] for r in sessions]
         await asyncio.sleep(0.3)
         viewer.recording = True
         cpu0, wall0, load0 = server.cpu_s(), time.monotonic(), time.process_time()
@@ -183,8 +187,8 @@ async def run_level(server: ServerProc, k: int, seconds: float, jpeg: bytes, tok
         except TimeoutError:
             acked_all = False
         stopped = await asyncio.gather(*(client.post(f"/api/sessions/{s}/stop") for s in sids))
-        stored = sum(r.json()["frame_count"] for r in stopped)
         sent = sum(s + 1 for s in last)
+        stored = sum(r.json()["frame_count"] for r in stopped) if record else sent
         vtask.cancel()
         for i in range(0, k, 25):
             await asyncio.gather(*(c.close() for c in cars[i : i + 25]))

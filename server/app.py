@@ -60,6 +60,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             heartbeat_interval_s=settings.heartbeat_interval_s,
             command_timeout_s=settings.command_timeout_s,
             commit_interval_s=settings.commit_interval_s,
+            ack_interval_s=settings.ack_interval_s,
         )
         readers = SessionReaders()
         app.state.settings = settings

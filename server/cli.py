@@ -6,8 +6,8 @@ Only the standard library is imported at module level; the server's modules load
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
-import os
 import signal
 import subprocess
 import sys
@@ -78,7 +78,8 @@ def run_server(args: argparse.Namespace) -> int:
     except UnsafeExposureError as exc:
         print(f"drivelab server: {exc}", file=sys.stderr)
         return 2
-    serve(settings)
+    with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises Ctrl-C after its clean shutdown
+        serve(settings)
     return 0
 
 
@@ -100,8 +101,16 @@ def _stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None
         proc.wait(timeout_s)
 
 
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_up(args: argparse.Namespace) -> int:
-    """Handler of `drivelab up`: the server here, one simulated car as its own `drivelab car` process."""
+    """Handler of `drivelab up`: the server here, one simulated car as its own `drivelab car` process.
+
+    The server runs in a thread so that Ctrl-C (or SIGTERM) lands here: the car stops first (its last
+    frames still get acknowledged), then the server.
+    """
     import uvicorn
 
     from server.app import UnsafeExposureError
@@ -115,33 +124,38 @@ def run_up(args: argparse.Namespace) -> int:
         return 2
     car_token = tokens.car_token(UP_CAR_ID)
     server = uvicorn.Server(uvicorn_config(settings))
-    car: list[subprocess.Popen[bytes]] = []
-
-    def start_car() -> None:
-        deadline = time.monotonic() + 60
-        while not server.started and not server.should_exit and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if not server.started or server.should_exit:
-            return
-        url = f"http://127.0.0.1:{settings.port}"
-        cmd = _car_command(args, url, car_token)
-        # Its own process group: Ctrl-C reaches the server, which then stops the car in order.
-        car.append(subprocess.Popen(cmd, start_new_session=True, env=os.environ.copy()))
-        print(
-            f"drivelab up: simulated car {UP_CAR_ID} started (pid {car[0].pid}); Ctrl-C stops both",
-            flush=True,
-        )
-
-    starter = threading.Thread(target=start_car, name="start-car", daemon=True)
-    starter.start()
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    car: subprocess.Popen[bytes] | None = None
     try:
-        server.run()
+        thread.start()
+        deadline = time.monotonic() + 60
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
+                print("drivelab up: the server did not start (is the port in use?)", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        cmd = _car_command(args, f"http://127.0.0.1:{settings.port}", car_token)
+        # Its own session: the terminal's Ctrl-C reaches only us, and we stop the car in order.
+        car = subprocess.Popen(cmd, start_new_session=True)
+        print(
+            f"drivelab up: simulated car {UP_CAR_ID} running (pid {car.pid}); Ctrl-C stops both", flush=True
+        )
+        while thread.is_alive():
+            thread.join(0.5)
+            if car.poll() is not None:
+                print(f"drivelab up: the car process exited with {car.returncode}", file=sys.stderr)
+                return 1
+        return 1  # the server stopped on its own
+    except KeyboardInterrupt:
+        print("drivelab up: stopping the car, then the server", flush=True)
+        return 0
     finally:
+        if car is not None:
+            _stop_process(car)
         server.should_exit = True
-        starter.join(5)
-        for proc in car:
-            _stop_process(proc)
-    return 0
+        thread.join(10)
+        signal.signal(signal.SIGTERM, previous)
 
 
 def add_commands(sub: Any) -> None:

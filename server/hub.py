@@ -108,6 +108,7 @@ class CarLink:
     latest: LiveFrame | None = None
     seen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest seq received
     ack_pending: bool = False
+    acked_at: float = 0.0  # time.monotonic() of the last frame_ack sent
     out: asyncio.Queue[str] | None = None
     pending: dict[str, asyncio.Future[wire.Ack]] = field(default_factory=dict)
     close: Callable[[int, str], Awaitable[None]] | None = None
@@ -142,6 +143,7 @@ class CarHub:
         heartbeat_interval_s: float = 0.1,
         command_timeout_s: float = 2.0,
         commit_interval_s: float = 0.005,
+        ack_interval_s: float = 0.05,
     ) -> None:
         self.recorder = recorder
         self.cars: dict[str, CarLink] = {}
@@ -149,6 +151,7 @@ class CarHub:
         self.heartbeat_interval_s = heartbeat_interval_s
         self.command_timeout_s = command_timeout_s
         self.commit_interval_s = commit_interval_s
+        self.ack_interval_s = ack_interval_s
         self._dirty = asyncio.Event()
         self._acks: set[str] = set()  # cars with frames to acknowledge
         self._tasks: list[asyncio.Task[None]] = []
@@ -196,6 +199,7 @@ class CarHub:
         link.close = close
         link.last_seen = time.time()
         self.recorder.resume(hello.car_id)
+        link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
         log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
         return link
@@ -351,11 +355,22 @@ class CarHub:
             self._dirty.clear()
             cars, self._acks = self._acks, set()
             snapshot = {}
+            now = time.monotonic()
+            wake_in: float | None = None
             for car_id in cars:
                 link = self.cars.get(car_id)
-                if link is not None and link.ack_pending and link.boot_id in link.seen:
-                    link.ack_pending = False
-                    snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
+                if link is None or not link.ack_pending or link.boot_id not in link.seen:
+                    continue
+                wait = link.acked_at + self.ack_interval_s - now
+                if wait > 0:  # acked very recently: the next ack (cumulative) covers these frames too
+                    self._acks.add(car_id)
+                    wake_in = wait if wake_in is None else min(wake_in, wait)
+                    continue
+                link.ack_pending = False
+                link.acked_at = now
+                snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
+            if wake_in is not None:
+                asyncio.get_running_loop().call_later(wake_in, self._dirty.set)
             batch = self.recorder.take_dirty()
             failed: set[str] = set()
             if batch:

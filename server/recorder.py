@@ -46,6 +46,17 @@ class SessionBusy(RecorderError):
     """The session is still recording (stop it first)."""
 
 
+def _sync_all(batch: list[ActiveRecording]) -> list[int | BaseException]:
+    """sync() each writer in turn (in a pool thread); an error is returned in place of its count."""
+    out: list[int | BaseException] = []
+    for a in batch:
+        try:
+            out.append(a.writer.sync())
+        except (OSError, rec.RecordingError) as exc:
+            out.append(exc)
+    return out
+
+
 def new_session_id() -> str:
     """Sortable, unique and a valid wire Ident: s20250101-120000-1a2b3c."""
     return time.strftime("s%Y%m%d-%H%M%S-", time.gmtime()) + secrets.token_hex(3)
@@ -77,6 +88,7 @@ class Recorder:
         sessions_dir.mkdir(parents=True, exist_ok=True)
         trash_dir.mkdir(parents=True, exist_ok=True)
         self.active: dict[str, ActiveRecording] = {}  # by car_id
+        self._threads = sync_threads
         self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
         self._dirty: set[str] = set()
         self._progress_at = time.monotonic()
@@ -219,13 +231,19 @@ class Recorder:
         return [self.active[c] for c in dirty if c in self.active]
 
     async def commit(self, batch: list[ActiveRecording]) -> list[ActiveRecording]:
-        """fsync every writer in batch concurrently; returns those now durable (failures are logged)."""
+        """fsync every writer in batch (sync_threads chunks in parallel); returns those now durable."""
         loop = asyncio.get_running_loop()
-        results = await asyncio.gather(
-            *(loop.run_in_executor(self._pool, a.writer.sync) for a in batch), return_exceptions=True
-        )
+        n = self._threads
+        chunks = [batch[i::n] for i in range(min(n, len(batch)))]
+        # One executor call per chunk, not per writer: thread hand-offs cost the event loop more than fsync.
+        parts = await asyncio.gather(*(loop.run_in_executor(self._pool, _sync_all, c) for c in chunks))
+        results: dict[str, int | BaseException] = {}
+        for chunk, part in zip(chunks, parts, strict=True):
+            for a, r in zip(chunk, part, strict=True):
+                results[a.car_id] = r
         done = []
-        for active, result in zip(batch, results, strict=True):
+        for active in batch:
+            result = results[active.car_id]
             if isinstance(result, BaseException):
                 if not active.failed:
                     log.error("session %s: commit failed: %r (not acknowledged)", active.session_id, result)

@@ -31,6 +31,7 @@ def uvicorn_config(settings: ServerSettings, app: Any = None, **overrides: Any) 
         "ws_per_message_deflate": False,
         "log_level": "info",
         "lifespan": "on",
+        "ws": settings.ws_impl,
         "timeout_graceful_shutdown": 3,
     }
     kwargs.update(overrides)
