@@ -1,4 +1,4 @@
-"""Browser test fixtures: one headless Debian chromium per session, a fresh context per test, and a real
+"""Browser test fixtures: one headless Debian chromium per module, a fresh context per test, and a real
 lab stack (`drivelab server` + `drivelab car --backend sim` processes) per test module."""
 
 from __future__ import annotations
@@ -20,9 +20,13 @@ from tests.browser.browser_fixtures import (
 from tests.browser.live_stack import LiveStack, start_stack
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def chromium() -> Iterator[Any]:
-    """Debian's chromium driven by Playwright (headless)."""
+    """Debian's chromium driven by Playwright (headless), per test module.
+
+    Not per session: while Playwright's sync API is open its event loop counts as running in this thread,
+    so any later test calling asyncio.run() would fail.
+    """
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: install it: `apt-get install -y chromium`")
     from playwright.sync_api import sync_playwright

@@ -237,3 +237,23 @@ def test_drive_controller_sends_nothing_unless_the_car_is_in_user_mode(modules: 
     out = modules.evaluate(DRIVE_CONTROLLER_JS, {"canDrive": False})
     assert out["sent"] == []
     assert out["stops"] == ["space bar"], "the space bar stops cars in every mode"
+
+
+def test_arrow_keys_drive_unless_a_text_like_control_has_the_focus(modules: Any) -> None:
+    out = modules.evaluate(
+        """async () => {
+          const { isEditable } = await import('/js/driving.js');
+          const input = (type) => Object.assign(document.createElement('input'), { type });
+          return {
+            text: isEditable(input('text')), number: isEditable(input('number')),
+            range: isEditable(input('range')), radio: isEditable(input('radio')),
+            checkbox: isEditable(input('checkbox')), select: isEditable(document.createElement('select')),
+            button: isEditable(document.createElement('button')),
+            body: isEditable(document.body), window: isEditable(window),
+          };
+        }"""
+    )
+    assert out == {
+        "text": True, "number": True, "range": True, "select": True,
+        "radio": False, "checkbox": False, "button": False, "body": False, "window": False,
+    }  # fmt: skip

@@ -1,6 +1,7 @@
 // One card per car: live camera, telemetry bars and chart, operator controls, e-stop.
 
 import { RollingChart } from "./chart.js";
+import { releaseFocusAfterPointer } from "./driving.js";
 
 /** A number with fixed digits ("–" when unknown); never "-0.00". */
 function fmt(v, digits = 2) {
@@ -87,6 +88,7 @@ export class CarCard {
     el.estop.addEventListener("click", () => this.actions.estop(this.carId));
     el.record.addEventListener("click", () => this.toggleRecording());
     el["drive-target"].addEventListener("change", () => this.actions.selectDriveTarget(this.carId));
+    releaseFocusAfterPointer(el.throttle);
     el.camera.addEventListener("load", () => this.imageSettled());
     el.camera.addEventListener("error", () => this.imageSettled());
   }

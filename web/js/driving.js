@@ -7,10 +7,22 @@ export const DRIVE_HZ = 20;
 // so the car stops at once instead of waiting for its own 0.5 s drive timeout.
 const RELEASE_TICKS = 5;
 
-const EDITABLE = new Set(["INPUT", "SELECT", "TEXTAREA"]);
+// Inputs where the arrow keys do not edit anything: driving keeps them while one has the focus.
+const NON_TEXT_INPUTS = new Set(["radio", "checkbox", "button", "submit", "reset"]);
 
-function isEditable(target) {
-  return target instanceof Element && (EDITABLE.has(target.tagName) || target.isContentEditable);
+/** Whether arrow keys pressed on `target` belong to it (text, number, range, select) rather than driving. */
+export function isEditable(target) {
+  if (!(target instanceof Element)) return false;
+  if (target.tagName === "INPUT") return !NON_TEXT_INPUTS.has(target.type);
+  return target.tagName === "SELECT" || target.tagName === "TEXTAREA" || target.isContentEditable;
+}
+
+/**
+ * After a mouse or touch adjustment, give the focus back to the page so the arrow keys drive again
+ * instead of nudging the control; keyboard users keep the focus where they put it.
+ */
+export function releaseFocusAfterPointer(element) {
+  element.addEventListener("pointerup", () => element.blur());
 }
 
 export function isEstopKey(event) {

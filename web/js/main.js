@@ -3,7 +3,7 @@
 import { ApiClient, AuthError } from "./api.js";
 import { TokenPrompt, TokenStore } from "./auth.js";
 import { CarCard } from "./car_card.js";
-import { DriveController } from "./driving.js";
+import { DriveController, releaseFocusAfterPointer } from "./driving.js";
 import { Notices } from "./notices.js";
 import { driveMessage, estopMessage } from "./protocol.js";
 import { ViewerConnection } from "./viewer.js";
@@ -45,6 +45,7 @@ class Dashboard {
   start() {
     this.tokens.adoptFromLocation();
     const maxThrottle = $("max-drive-throttle");
+    releaseFocusAfterPointer(maxThrottle);
     maxThrottle.addEventListener("input", () => {
       $("max-drive-throttle-value").textContent = Number(maxThrottle.value).toFixed(2);
     });
