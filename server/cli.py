@@ -138,9 +138,7 @@ def run_up(args: argparse.Namespace) -> int:
         cmd = _car_command(args, f"http://127.0.0.1:{settings.port}", car_token)
         # Its own session: the terminal's Ctrl-C reaches only us, and we stop the car in order.
         car = subprocess.Popen(cmd, start_new_session=True)
-        print(
-            f"drivelab up: simulated car {UP_CAR_ID} running (pid {car.pid}); Ctrl-C stops both", flush=True
-        )
+        print(f"drivelab up: simulated car {UP_CAR_ID} (pid {car.pid}); Ctrl-C stops both", flush=True)
         while thread.is_alive():
             thread.join(0.5)
             if car.poll() is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import socket
 import threading
 import time
@@ -21,6 +22,33 @@ log = logging.getLogger(__name__)
 WS_MAX_SIZE = 4 * wire.MAX_MESSAGE_BYTES
 
 
+_TOKEN_IN_URL = re.compile(r"(token=)[^&\s\"']+")
+
+
+def _redact(text: str) -> str:
+    return _TOKEN_IN_URL.sub(r"\1***", text)
+
+
+class RedactTokens(logging.Filter):
+    """Replace `token=<secret>` in uvicorn's log lines (websocket URLs carry tokens) with `token=***`."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.args and isinstance(record.args, tuple):
+            record.args = tuple(
+                _TOKEN_IN_URL.sub(r"\1***", a) if isinstance(a, str) else a for a in record.args
+            )
+        record.msg = _redact(str(record.msg))
+        return True
+
+
+def install_log_redaction() -> None:
+    """Redact tokens from the access and error logs of uvicorn (idempotent)."""
+    for name in ("uvicorn.access", "uvicorn.error"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in logger.filters):
+            logger.addFilter(RedactTokens())
+
+
 def uvicorn_config(settings: ServerSettings, app: Any = None, **overrides: Any) -> uvicorn.Config:
     """The uvicorn configuration of the drivelab server for these settings (app: create_app(settings))."""
     kwargs: dict[str, Any] = {
@@ -35,7 +63,9 @@ def uvicorn_config(settings: ServerSettings, app: Any = None, **overrides: Any) 
         "timeout_graceful_shutdown": 3,
     }
     kwargs.update(overrides)
-    return uvicorn.Config(app if app is not None else create_app(settings), **kwargs)
+    config = uvicorn.Config(app if app is not None else create_app(settings), **kwargs)
+    install_log_redaction()  # after Config: it (re)configures uvicorn's loggers
+    return config
 
 
 def serve(settings: ServerSettings, **overrides: Any) -> None:

@@ -45,9 +45,11 @@ def test_up_runs_server_and_simulated_car_and_stops_both(tmp_path: Path) -> None
         assert proc.wait(timeout=30) == 0
         out = proc.stdout.read().decode() if proc.stdout else ""
         assert f"http://127.0.0.1:{port}/#token={token}" in out
+        car_token = json.loads((tmp_path / "tokens.json").read_text())["cars"]["sim-1"]
+        assert car_token not in out and "/ws/car?token=***" in out  # the access log redacts tokens
         with pytest.raises(httpx.TransportError):
             httpx.get(f"{base}/api/health", timeout=1)
-        match = re.search(r"simulated car sim-1 \(pid (\d+)\)", out)
+        match = re.search(r"simulated car sim-1 .*?\(pid (\d+)\)", out)
         assert match is not None, out
         with pytest.raises(ProcessLookupError):  # the car process is gone too (reaped by `up`)
             os.kill(int(match[1]), 0)
