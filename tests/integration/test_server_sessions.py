@@ -1,0 +1,85 @@
+"""Session management over REST: list, frame marks, confirmed atomic delete to trash, restore; OpenAPI."""
+
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+
+from server.car_client import WireCar
+from tests.integration.conftest import LiveServer
+
+JPEG = b"\xff\xd8" + bytes(500) + b"\xff\xd9"
+
+
+def _record(server: LiveServer, car_id: str, n: int) -> str:
+    async def run() -> str:
+        async with (
+            WireCar(server.car_url(car_id), car_id) as car,
+            httpx.AsyncClient(base_url=server.base_url, headers=server.headers) as client,
+        ):
+            await asyncio.sleep(0.05)
+            sid = (await client.post("/api/sessions", json={"car_id": car_id})).json()["session_id"]
+            assert (await client.post("/api/sessions", json={"car_id": car_id})).status_code == 409
+            for seq in range(n):
+                await car.send_frame(seq, JPEG, capture_time=100.0 + seq * 0.05)
+            await car.wait_acked(n - 1)
+            assert (await client.post(f"/api/sessions/{sid}/stop")).status_code == 200
+            return str(sid)
+
+    return asyncio.run(run())
+
+
+def test_sessions_list_marks_delete_and_restore(live_server: LiveServer) -> None:
+    sid = _record(live_server, "car-s", 12)
+    c = httpx.Client(base_url=live_server.base_url, headers=live_server.headers)
+    with c:
+        listed = c.get("/api/sessions", params={"car_id": "car-s"}).json()
+        assert [s["session_id"] for s in listed] == [sid]
+        assert listed[0]["frame_count"] == 12 and abs(listed[0]["duration_s"] - 0.55) < 1e-6
+        assert c.post(f"/api/sessions/{sid}/stop").status_code == 409
+        assert c.post("/api/sessions", json={"car_id": "ghost"}).status_code == 409
+        assert c.post("/api/sessions", json={"car_id": "car-s", "x": 1}).status_code == 422
+
+        r = c.post(f"/api/sessions/{sid}/frames/delete", json={"indexes": [2, 3, 3]})
+        assert r.json()["deleted"] == [2, 3]
+        frames = c.get(f"/api/sessions/{sid}/frames").json()["frames"]
+        assert [f["index"] for f in frames if f["deleted"]] == [2, 3] and len(frames) == 12
+        assert c.post(f"/api/sessions/{sid}/frames/restore", json={"indexes": [3]}).json()["deleted"] == [2]
+        assert c.post(f"/api/sessions/{sid}/frames/delete", json={"indexes": [99]}).status_code == 422
+
+        assert c.delete(f"/api/sessions/{sid}").status_code == 400  # no confirmation
+        assert c.delete(f"/api/sessions/{sid}", params={"confirm": "other"}).status_code == 400
+        r = c.delete(f"/api/sessions/{sid}", params={"confirm": sid})
+        assert r.status_code == 200 and r.json()["status"] == "deleted"
+        assert not (live_server.data_dir / "sessions" / sid).exists()
+        assert (live_server.data_dir / "trash" / sid / "session.json").exists()  # moved, not removed
+        assert c.get("/api/sessions").json() == []
+        assert c.get(f"/api/sessions/{sid}/frames").status_code == 404
+        assert len(c.get("/api/sessions", params={"include_deleted": True}).json()) == 1
+
+        r = c.post(f"/api/sessions/{sid}/restore")
+        assert r.status_code == 200 and r.json()["status"] == "stopped"
+        assert c.get(f"/api/sessions/{sid}/frames/11.jpg").content == JPEG
+        assert c.get(f"/api/sessions/{sid}/frames").json()["frames"][2]["deleted"] is True
+        assert c.get("/api/sessions/nope").status_code == 404
+
+
+def test_openapi_documents_the_rest_api(live_server: LiveServer) -> None:
+    spec = httpx.get(f"{live_server.base_url}/openapi.json").json()
+    paths = spec["paths"]
+    for path in (
+        "/api/health",
+        "/api/cars",
+        "/api/cars/{car_id}/commands",
+        "/api/cars/{car_id}/estop",
+        "/api/sessions",
+        "/api/sessions/{session_id}/frames",
+        "/api/sessions/{session_id}/frames/{index}.jpg",
+    ):
+        assert path in paths, path
+    schemas = spec["components"]["schemas"]
+    assert {"CarPublic", "SessionPublic", "SessionCreate", "CommandPublic", "FramePage"} <= set(schemas)
+    ok = paths["/api/cars"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    assert ok["items"]["$ref"].endswith("/CarPublic")
+    assert "HTTPBearer" in spec["components"]["securitySchemes"]
