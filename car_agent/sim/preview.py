@@ -67,12 +67,14 @@ def path_map(
         return round((x - room.xmin) * px_per_m), round((room.ymax - y) * px_per_m)
 
     speeds = np.array([s[4] for s in samples], np.float32) if samples else np.zeros(0, np.float32)
-    vmax = max(float(speeds.max()) if speeds.size else 1.0, 0.1)
+    # Colour range from the speeds driven (2nd-99.5th percentile), so corner slow-downs show.
+    vmin = float(np.percentile(speeds, 2)) if speeds.size else 0.0
+    vmax = max(float(np.percentile(speeds, 99.5)) if speeds.size else 1.0, vmin + 0.1)
     lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1]
     for (_, x0, y0, _, v0), (_, x1, y1, _, _) in itertools.pairwise(samples):
         if math.hypot(x1 - x0, y1 - y0) > 0.5:  # a reset after a wall hit: no line across
             continue
-        colour = lut[min(255, int(255 * max(v0, 0.0) / vmax))]
+        colour = lut[min(255, max(0, int(255 * (v0 - vmin) / (vmax - vmin))))]
         cv2.line(img, px(x0, y0), px(x1, y1), tuple(int(c) for c in colour), 2, cv2.LINE_AA)
     for hit in hits:
         cx, cy = px(hit.x, hit.y)
@@ -86,7 +88,7 @@ def path_map(
     bar = np.repeat(cv2.resize(lut[None, :, :], (bar_w, 1)), bar_h, axis=0)
     img[y0 : y0 + bar_h, x0 : x0 + bar_w] = bar
     font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(img, "0", (x0, y0 + bar_h + 14), font, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{vmin:.2f}", (x0, y0 + bar_h + 14), font, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(img, f"{vmax:.2f} m/s", (x0 + bar_w - 60, y0 + bar_h + 14), font, 0.45, (255, 255, 255), 1)
     cv2.putText(img, f"{len(hits)} wall hits (X)", (x0 + bar_w + 16, y0 + 11), font, 0.5, (255, 90, 90), 1)
     if title:

@@ -153,7 +153,7 @@ class Teacher:
             integral = min(0.15, max(-0.15, integral + 0.02 * err))
         if record:
             self._integral = integral
-        ue = ue + 0.35 * err + integral
+        ue = ue + min(0.12, max(-0.12, 0.35 * err)) + integral  # a bounded P term: no overshoot from rest
         return max(0.0, min(1.0, p.esc_deadband + ue * (1.0 - p.esc_deadband)))
 
     def _predict(self, capture_time: float) -> tuple[float, float, float, float]:
