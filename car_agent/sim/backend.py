@@ -8,7 +8,7 @@ advances the physics to the wall clock, and capture times are on that clock (Rea
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from car_agent.core import Clock, Command, Observation, RealClock
 from car_agent.sim.config import SimConfig
@@ -87,9 +87,12 @@ class SimBackend:
         return t - self._origin
 
     def drain_events(self) -> list[SimEvent]:
-        """Lap and infraction events since the last call (source 'sim')."""
+        """Lap and infraction events since the last call (source sim), on this backend's capture clock."""
         with self._lock:
-            return self.sim.drain_events()
+            events = self.sim.drain_events()
+        if self._origin == 0.0:
+            return events
+        return [replace(e, time=e.time + self._origin) for e in events]
 
 
 @dataclass

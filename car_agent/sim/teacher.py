@@ -82,7 +82,8 @@ class Teacher:
         p = sim.params
         self._p = p
         self._scratch = CarPhysics(replace(p, dt=0.01, servo_jitter=0.0))
-        self._sent: deque[tuple[float, Command]] = deque()  # (expected apply time, command) issued by us
+        # (expected apply time, command) of the commands it sent: only the predictive option needs them
+        self._sent: deque[tuple[float, Command]] = deque(maxlen=512)
         self._integral = 0.0
         self._profile = self._speed_profile() if self.plan.profile else None
 
@@ -134,7 +135,7 @@ class Teacher:
         else:
             throttle = self._throttle(self.target_speed(sim.progress, car.v), car.v, record)
         cmd = Command(steering, throttle)
-        if record:
+        if record and self.predictive:
             self._sent.append((capture_time + self.latency_s, cmd))
         return cmd
 

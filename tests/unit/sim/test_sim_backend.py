@@ -134,6 +134,13 @@ def test_realtime_mode_follows_the_wall_clock() -> None:
     assert obs.capture_time == pytest.approx(100.8)
     assert sim.time == pytest.approx(0.8) and sim.car.v > 0.5
     assert backend.to_sim_time(obs.capture_time) == pytest.approx(0.8)
+    backend.stop()
+    sim.actuate(Command(1.0, 0.6))  # hard left into the inside edge
+    clock.t += 1.0
+    backend.read()
+    (hit,) = backend.drain_events()
+    assert 100.8 < hit.time < 101.8  # on the capture clock, like the frames
+    assert sim.events[0].time == pytest.approx(hit.time - 100.0)
 
 
 def test_teacher_label_does_not_disturb_its_prediction() -> None:
