@@ -381,7 +381,12 @@ class CarHub:
                     link.ack_pending = True
                     self._acks.add(car_id)
                     continue
-                link.send(wire.encode_server_message(wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)))
+                ack = wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)
+                if not link.send(wire.encode_server_message(ack), droppable=True) and link.connected:
+                    # The car is not reading: retry later rather than grow its queue.
+                    link.ack_pending = True
+                    self._acks.add(car_id)
+                    asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
             if failed:
                 await asyncio.sleep(0.5)  # a failing disk: retry, do not spin
                 self._dirty.set()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 
@@ -134,5 +135,28 @@ def test_viewer_gets_cars_frames_and_drives(live_server: LiveServer) -> None:
             await viewer.send(json.dumps({"type": "estop", "car_id": "car-c"}))
             await car.wait_command("estop")
             assert [(d.steering, d.throttle) for d in car.drives] == [(0.5, 0.2)]
+
+    asyncio.run(run())
+
+
+def test_a_stalled_viewer_skips_frames_and_never_blocks_the_car(live_server: LiveServer) -> None:
+    jpeg = b"\xff\xd8" + bytes(60_000) + b"\xff\xd9"
+    n = 300  # 18 MB: far more than the socket buffers between the server and a viewer that does not read
+
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url("car-v"), "car-v") as car,
+            connect(live_server.viewer_url(), compression=None, max_size=None, max_queue=1) as viewer,
+        ):
+            # The viewer reads nothing while the car streams: the car's acks must keep coming.
+            for seq in range(n):
+                await car.send_frame(seq, jpeg)
+            await car.wait_acked(n - 1, timeout_s=10)
+            frames = 0
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0):
+                    async for msg in viewer:
+                        frames += isinstance(msg, bytes)
+            assert 0 < frames < n / 2, frames
 
     asyncio.run(run())
