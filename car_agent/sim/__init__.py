@@ -11,7 +11,8 @@ from car_agent.sim.errors import SimConfigError, SimError, TrackError
 from car_agent.sim.events import InfractionEvent, LapEvent, SimEvent
 from car_agent.sim.physics import CarParams
 from car_agent.sim.teacher import REGIMES, SpeedPlan, Teacher, parse_speed
-from car_agent.sim.track import Track, load_track_file, track_from_spec
+from car_agent.sim.track import Track
+from car_agent.sim.trackfile import load_track_file, track_from_spec
 from car_agent.sim.tracks import get_track
 from car_agent.sim.world import Simulator, Truth
 

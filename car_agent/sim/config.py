@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from car_agent.sim.camera import CameraParams
 from car_agent.sim.errors import SimConfigError
@@ -33,7 +33,5 @@ class SimConfig:
 
     def with_effects(self, on: bool) -> SimConfig:
         """The same world with every camera effect (noise, motion blur, lighting drift) on or off."""
-        from dataclasses import replace
-
         cam = replace(self.camera, noise=on, motion_blur=on, lighting=on)
         return replace(self, camera=cam)

@@ -52,7 +52,15 @@ class Renderer:
         self._room = (room.xmin, room.ymin, room.xmax, room.ymax)
         # A wall is at least (room margin - 0.45 m) away while the car is on the track or just off it (it is
         # reset when its body crosses an edge); nearer floor hits can never be hidden by a wall.
-        margin = min(room.xmax - track.x.max(), track.x.min() - room.xmin) - track.width / 2
+        margin = (
+            min(
+                room.xmax - track.x.max(),
+                track.x.min() - room.xmin,
+                room.ymax - track.y.max(),
+                track.y.min() - room.ymin,
+            )
+            - track.width / 2
+        )
         min_range = max(0.2, margin - 0.45)
         far_rows = np.nonzero((table.floor_range > min_range).any(axis=1))[0]
         self._band = int(far_rows.max()) + 1 if far_rows.size else 0

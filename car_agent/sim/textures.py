@@ -61,7 +61,7 @@ def _floor(track: Track, rng: np.random.Generator) -> np.ndarray:
         shade *= 1.0 + 0.18 * np.exp(-((gx - lx) ** 2 + (gy - ly) ** 2) / (2 * radius**2))
     img = np.clip(base[None, None, :] * shade[..., None], 0, 255)
     # Track markings from the nearest-centreline grid (same 1 cm cells).
-    nearest = _nearest_for(track, gx, gy)
+    nearest = track.nearest_index(gx, gy)
     cx, cy = track.x[nearest], track.y[nearest]
     hd = track.heading[nearest]
     dx, dy = gx - cx, gy - cy
@@ -76,13 +76,6 @@ def _floor(track: Track, rng: np.random.Generator) -> np.ndarray:
     out = img.astype(np.uint8)
     # A slight blur stands in for mip-mapping: distant floor texels are minified several times.
     return cv2.GaussianBlur(out, (3, 3), 0.7)
-
-
-def _nearest_for(track: Track, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    r = track.room
-    gi = np.clip(np.rint((gx - r.xmin) / 0.01), 0, track.grid_w - 1).astype(np.int64)
-    gj = np.clip(np.rint((gy - r.ymin) / 0.01), 0, track.grid_h - 1).astype(np.int64)
-    return track._nearest[gj, gi]
 
 
 def _wall(length: float, colour: tuple[int, int, int], rng: np.random.Generator) -> np.ndarray:

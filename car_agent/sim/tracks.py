@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from car_agent.sim.errors import TrackError
-from car_agent.sim.track import Track, load_track_file, track_from_spec
+from car_agent.sim.track import Track
+from car_agent.sim.trackfile import load_track_file, track_from_spec
 
 # Closure: the east-west straights sum to 3.55 m and the north-south ones differ by 2.0 m; the short 0.3196 m
 # straight between the last two left turns makes the centreline exactly 17.00 m.
