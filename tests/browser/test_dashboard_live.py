@@ -68,6 +68,8 @@ def test_operator_flow_live_frames_mode_recording_estop(page: Any, stack: LiveSt
     wait_number(page, card, "frame-seq", ">", first_seq + 5)
     expect(camera).not_to_have_attribute("src", first_src)
     assert camera.evaluate("img => img.complete && img.naturalWidth > 0")
+    # Replaced frames do not pile up in memory: their Blob URLs are revoked.
+    assert page.evaluate("u => fetch(u).then(() => 'alive', () => 'revoked')", first_src) == "revoked"
 
     # Throttle, then teacher mode: the simulated expert drives and the car picks up speed.
     card.get_by_test_id("throttle-slider").fill("0.4")
