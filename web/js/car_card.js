@@ -147,6 +147,8 @@ export class CarCard {
     el.backend.textContent = car.backend ? car.backend : "";
     el.link.textContent = car.connected ? "car online" : "car offline";
     el.link.dataset.state = car.connected ? "ok" : "off";
+    el.link.title =
+      typeof car.last_seen === "number" ? `last frame ${new Date(car.last_seen * 1000).toLocaleTimeString()}` : "";
     const badge = el["estop-state"];
     if (car.estopped) {
       badge.textContent = "E-STOPPED";

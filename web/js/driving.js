@@ -48,6 +48,10 @@ export class DriveController {
     this.onKeyDown = this.onKeyDown.bind(this);
     this.onKeyUp = this.onKeyUp.bind(this);
     this.onBlur = () => this.held.clear();
+    // A hidden tab gets its timers slowed to ~1 Hz: stop driving rather than send stale keys.
+    this.onVisibility = () => {
+      if (this.win.document && this.win.document.hidden) this.held.clear();
+    };
     this.onPadChange = () => this.reportInput();
   }
 
@@ -56,6 +60,7 @@ export class DriveController {
     this.win.addEventListener("keydown", this.onKeyDown, { capture: true });
     this.win.addEventListener("keyup", this.onKeyUp, { capture: true });
     this.win.addEventListener("blur", this.onBlur);
+    this.win.document?.addEventListener("visibilitychange", this.onVisibility);
     this.win.addEventListener("gamepadconnected", this.onPadChange);
     this.win.addEventListener("gamepaddisconnected", this.onPadChange);
     this.timer = setInterval(() => this.tick(), 1000 / DRIVE_HZ);
@@ -67,6 +72,7 @@ export class DriveController {
     this.win.removeEventListener("keydown", this.onKeyDown, { capture: true });
     this.win.removeEventListener("keyup", this.onKeyUp, { capture: true });
     this.win.removeEventListener("blur", this.onBlur);
+    this.win.document?.removeEventListener("visibilitychange", this.onVisibility);
     this.win.removeEventListener("gamepadconnected", this.onPadChange);
     this.win.removeEventListener("gamepaddisconnected", this.onPadChange);
   }
