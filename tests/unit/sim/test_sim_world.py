@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from car_agent.core import STOP, Command
@@ -97,3 +98,24 @@ def test_transport_delay_reaches_the_actuators_later() -> None:
     assert sim.actuator == applied
     sim.stop_now()
     assert sim.actuator == STOP and sim.pending() == []
+
+
+def test_lap_event_counts_the_infractions_of_its_lap() -> None:
+    from car_agent.core import Observation
+    from car_agent.sim import Teacher
+
+    sim = Simulator(SimConfig(penalty_s=0.5))
+    _hit_the_wall(sim)
+    teacher = Teacher(sim, "expert")
+    blank = np.zeros((1, 1, 3), np.uint8)
+    seq = 0
+    while len(sim.laps) < 2 and sim.time < 40.0:
+        seq += 1
+        sim.actuate(teacher(Observation(blank, sim.time, seq)))
+        sim.step(0.05)
+    first, second = sim.laps
+    assert (first.lap, first.infractions) == (1, 1)
+    assert (second.lap, second.infractions) == (2, 0)
+    assert first.lap_time > second.lap_time + 0.4  # the hit, the penalty hold and the restart cost time
+    assert second.lap_time == pytest.approx(second.time - first.time)
+    assert json.loads(json.dumps(sim.truth().to_dict()))["lap"] == 3
