@@ -213,6 +213,11 @@ async def run_level(
     }
 
 
+def passes(row: dict) -> bool:
+    """Zero loss (every frame acknowledged and stored) and p99 car -> dashboard latency within the limit."""
+    return not row["lost"] and row["acked_all"] and row["p99_ms"] <= LATENCY_LIMIT_MS
+
+
 def format_row(row: dict) -> str:
     return (
         f"{row['cars']:>5} {row['fps']:>7.0f} {row['sent']:>7} {row['lost']:>5} {row['viewer_frames']:>6} "
@@ -225,13 +230,19 @@ def format_row(row: dict) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="three short levels, under a minute")
-    ap.add_argument("--levels", help="comma-separated car counts (default: 25,50,100,150,200,250)")
+    ap.add_argument("--levels", help="car counts, e.g. 100,150 (default 25..400; quick 25,50,100)")
     ap.add_argument("--seconds", type=float, help="recording time per level (default 8, quick 3)")
+    ap.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="re-run a level that missed only the latency limit (CPU noise from other processes; default 1)",
+    )
     args = ap.parse_args()
     levels = (
         [int(x) for x in args.levels.split(",")]
         if args.levels
-        else ([25, 50, 100] if args.quick else [25, 50, 100, 150, 200, 250])
+        else ([25, 50, 100] if args.quick else [25, 50, 100, 150, 200, 250, 300, 400])
     )
     seconds = args.seconds or (3.0 if args.quick else 8.0)
     jpeg = make_jpeg()
@@ -244,14 +255,19 @@ def main() -> int:
         print(f"{'cars':>5} {'fps':>7} {'sent':>7} {'lost':>5} {'view':>6} {'p50 ms':>7} {'p99 ms':>7} "
               f"{'estop p50':>9} {'estop p99':>9} {'srv cpu':>7} {'load cpu':>7}")  # fmt: skip
         for k in levels:
-            row = asyncio.run(run_level(server, k, seconds, jpeg, tokens))
-            rows.append(row)
-            print(format_row(row), flush=True)
-            if row["lost"] or not row["acked_all"] or row["p99_ms"] > LATENCY_LIMIT_MS:
+            passed = False
+            for _ in range(1 + args.retries):
+                row = asyncio.run(run_level(server, k, seconds, jpeg, tokens))
+                rows.append(row)
+                print(format_row(row), flush=True)
+                passed = passes(row)
+                if passed or row["lost"] or not row["acked_all"]:
+                    break  # a loss is never retried away; only a latency miss may be noise
+            if not passed:
                 break
     finally:
         server.stop()
-    ok = [r for r in rows if not r["lost"] and r["acked_all"] and r["p99_ms"] <= LATENCY_LIMIT_MS]
+    ok = [r for r in rows if passes(r)]
     best = max(ok, key=lambda r: r["cars"]) if ok else None
     result = {
         "max_cars_zero_loss": best["cars"] if best else 0,

@@ -198,7 +198,8 @@ class CarHub:
         link.out = out
         link.close = close
         link.last_seen = time.time()
-        self.recorder.resume(hello.car_id)
+        # A session left recording by a crash continues; reopening scans its files, so not on the loop.
+        await asyncio.to_thread(self.recorder.resume, hello.car_id)
         link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
         log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
