@@ -2,19 +2,41 @@
 
 Public API: SimConfig, Simulator, Truth, SimBackend, VirtualClock, Teacher, SpeedPlan, REGIMES, make_sim,
 SimCar, LapEvent, InfractionEvent, Track, get_track, load_track_file, CarParams, CameraParams, the errors.
+Names load on first use (PEP 562), so `drivelab --help` and `car_agent.sim.cli` do not import numpy or OpenCV.
 """
 
-from car_agent.sim.backend import SimBackend, SimCar, SimClosedError, VirtualClock, make_sim
-from car_agent.sim.camera import CameraParams
-from car_agent.sim.config import SimConfig
-from car_agent.sim.errors import SimConfigError, SimError, TrackError
-from car_agent.sim.events import InfractionEvent, LapEvent, SimEvent
-from car_agent.sim.physics import CarParams
-from car_agent.sim.teacher import REGIMES, SpeedPlan, Teacher, parse_speed
-from car_agent.sim.track import Track
-from car_agent.sim.trackfile import load_track_file, track_from_spec
-from car_agent.sim.tracks import get_track
-from car_agent.sim.world import Simulator, Truth
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from car_agent.sim.backend import SimBackend, SimCar, SimClosedError, VirtualClock, make_sim
+    from car_agent.sim.camera import CameraParams
+    from car_agent.sim.config import SimConfig
+    from car_agent.sim.errors import SimConfigError, SimError, TrackError
+    from car_agent.sim.events import InfractionEvent, LapEvent, SimEvent
+    from car_agent.sim.physics import CarParams
+    from car_agent.sim.teacher import REGIMES, SpeedPlan, Teacher, parse_speed
+    from car_agent.sim.track import Track
+    from car_agent.sim.trackfile import load_track_file, track_from_spec
+    from car_agent.sim.tracks import get_track
+    from car_agent.sim.world import Simulator, Truth
+
+_WHERE = {
+    "backend": ("SimBackend", "SimCar", "SimClosedError", "VirtualClock", "make_sim"),
+    "camera": ("CameraParams",),
+    "config": ("SimConfig",),
+    "errors": ("SimConfigError", "SimError", "TrackError"),
+    "events": ("InfractionEvent", "LapEvent", "SimEvent"),
+    "physics": ("CarParams",),
+    "teacher": ("REGIMES", "SpeedPlan", "Teacher", "parse_speed"),
+    "track": ("Track",),
+    "trackfile": ("load_track_file", "track_from_spec"),
+    "tracks": ("get_track",),
+    "world": ("Simulator", "Truth"),
+}
+_MODULE_OF = {name: module for module, names in _WHERE.items() for name in names}
 
 __all__ = [
     "REGIMES",
@@ -42,3 +64,12 @@ __all__ = [
     "parse_speed",
     "track_from_spec",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'car_agent.sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"car_agent.sim.{module}"), name)
+    globals()[name] = value
+    return value

@@ -4,7 +4,6 @@ lookup.
 A track is a closed centreline driven counter-clockwise, starting at the start/finish line (s = 0). Its spec
 is a dict, or a JSON file read by trackfile.py (schema in docs/sim.md):
 
-
     {"name": "tartu17", "width": 0.75, "room_margin": 1.0,
      "segments": [{"type": "straight", "length": 1.8}, {"type": "arc", "radius": 0.9, "angle_deg": 90}, ...]}
 

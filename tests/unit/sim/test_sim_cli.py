@@ -53,3 +53,21 @@ def test_sim_preview_writes_pictures(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert sheet is not None and sheet.shape[1] > 6 * 320
     assert path is not None and path.shape[0] > 400 and path.shape[1] > 400
     assert out["infractions"] == 0
+
+
+def test_cli_module_and_package_import_no_numpy_or_opencv() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, car_agent.sim.cli; print(sorted(m for m in ('numpy', 'cv2') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_package_exports_resolve() -> None:
+    import car_agent.sim as sim
+
+    for name in sim.__all__:
+        assert getattr(sim, name) is not None
+    with pytest.raises(AttributeError):
+        _ = sim.NoSuchThing  # type: ignore[attr-defined]
