@@ -1,15 +1,12 @@
-"""Shared helpers of the simulator tests."""
+"""Shared fixtures of the simulator tests."""
 
 from __future__ import annotations
 
-import cv2
 import pytest
 
-cv2.setNumThreads(1)
+from car_agent.sim import Track, get_track
 
 
 @pytest.fixture(scope="session")
-def tartu17():  # type: ignore[no-untyped-def]
-    from car_agent.sim import get_track
-
+def tartu17() -> Track:
     return get_track("tartu17")
