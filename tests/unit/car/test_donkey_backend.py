@@ -149,7 +149,8 @@ def test_camera_frames_come_back_rgb_resized_with_capture_times(tmp_path: Path, 
         assert all(b.capture_time > a.capture_time for a, b in itertools.pairwise(obs))
         cap.fail.set()
         with pytest.raises(CameraError, match="no camera frame"):
-            car.read()
+            for _ in range(3):  # a frame grabbed just before the failure may still come first
+                car.read()
     finally:
         car.close()
     assert cap.released

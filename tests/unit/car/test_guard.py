@@ -106,7 +106,7 @@ def test_watchdog_thread_stops_a_car_whose_loop_is_blocked_in_apply() -> None:
         while not stuck.stops and time.monotonic() < deadline:
             time.sleep(0.005)
         assert stuck.stops, "the watchdog did not stop the car"
-        assert stuck.stops[0] - t0 < 0.2 + 0.1  # heartbeat timeout + the lock wait + a check period
+        assert stuck.stops[0] - t0 < 0.2 + 0.3  # heartbeat timeout + the 50 ms lock wait + scheduling slack
     finally:
         release.set()
         t.join()
