@@ -24,7 +24,7 @@ UP_CAR_ID = "sim-1"
 def _add_server_args(p: argparse.ArgumentParser, *, host: str | None, port: int | None) -> None:
     p.add_argument("--host", default=host, help="interface to bind (default 127.0.0.1; others warn)")
     p.add_argument("--port", type=int, default=port, help="TCP port (default 8000)")
-    p.add_argument("--data-dir", type=Path, help="sessions, database and tokens (default ./drivelab-data)")
+    p.add_argument("--data-dir", type=Path, help="sessions, database and tokens (default ./.drivelab)")
     p.add_argument("--database-url", help="SQLAlchemy URL (default: SQLite in the data dir)")
     p.add_argument("--web-dir", type=Path, help="dashboard files served at / (default: the repo's web/)")
 

@@ -19,7 +19,7 @@ class ServerSettings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    data_dir: Path = Path("./drivelab-data")
+    data_dir: Path = Path(".drivelab")  # in the working directory; .gitignore lists it
     # None: SQLite file <data_dir>/drivelab.sqlite3; e.g. postgresql+psycopg://user@host/db for PostgreSQL.
     database_url: str | None = None
     web_dir: Path = DEFAULT_WEB_DIR
