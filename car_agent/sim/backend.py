@@ -7,6 +7,7 @@ advances the physics to the wall clock, and capture times are on that clock (Rea
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, replace
 
@@ -16,6 +17,10 @@ from car_agent.sim.errors import SimError
 from car_agent.sim.events import SimEvent
 from car_agent.sim.teacher import SpeedPlan, Teacher
 from car_agent.sim.world import Simulator
+
+log = logging.getLogger(__name__)
+
+MAX_CATCH_UP_S = 2.0  # real time: a larger lag behind the wall clock pauses the world instead
 
 
 class SimClosedError(SimError):
@@ -52,8 +57,16 @@ class SimBackend:
         self._lock = threading.Lock()  # real time: the link thread may stop() while the loop reads
 
     def _sync(self) -> None:
-        if self.realtime:
-            self.sim.step_to(self.clock.now() - self._origin)
+        if not self.realtime:
+            return
+        target = self.clock.now() - self._origin
+        lag = target - self.sim.time
+        if lag > MAX_CATCH_UP_S:
+            # A stall (a suspended laptop, a debugger): the world pauses instead of replaying it in one go.
+            log.warning("simulator %.1f s behind the wall clock: pausing the world over the gap", lag)
+            self._origin += lag - self.sim.params.dt
+            target = self.clock.now() - self._origin
+        self.sim.step_to(target)
 
     def read(self) -> Observation:
         """Render the frame at the current sim time; capture_time is sim time (real time: the wall clock)."""

@@ -104,7 +104,7 @@ class Simulator:
     # --- time -----------------------------------------------------------------------------------------------
     def step_to(self, t: float) -> None:
         """Advance the physics in fixed steps up to sim time t (no-op when t is not ahead)."""
-        if t <= self.time:
+        if not t > self.time:  # also refuses NaN
             return
         dt = self.params.dt
         car = self.car

@@ -159,3 +159,17 @@ def test_realtime_drive_loop_runs_at_20_hz_on_the_wall_clock() -> None:
     assert 8 <= stats.frames <= 11  # 20 Hz for half a second
     assert car.sim.time == pytest.approx(car.clock.now() - start, abs=0.06)
     assert car.sim.car.v > 0.1  # the teacher drove off in real time
+
+
+def test_realtime_stall_pauses_the_world_instead_of_replaying_it(caplog: pytest.LogCaptureFixture) -> None:
+    clock = ManualClock()
+    sim = Simulator(NO_EFFECTS)
+    backend = SimBackend(sim, realtime=True, clock=clock)
+    backend.read()
+    clock.t += 3600.0  # an hour asleep
+    obs = backend.read()
+    assert obs.capture_time == clock.t  # still on the wall clock
+    assert sim.time < 0.01  # but the world did not run an hour of physics
+    assert "pausing the world" in caplog.text
+    sim.step_to(float("nan"))
+    assert sim.time < 0.01

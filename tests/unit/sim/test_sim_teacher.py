@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from car_agent.drive import DelayConfig
@@ -66,3 +67,34 @@ def test_predictive_teacher_turns_earlier_than_the_plain_one() -> None:
 
     plain, predictive = first_turn_onset(False), first_turn_onset(True)
     assert predictive < plain - 0.05  # seconds earlier at ~1.1 m/s: several centimetres of track
+
+
+def test_task_shift_the_same_place_needs_earlier_and_steeper_steering_when_fast() -> None:
+    """The paper's first finding, in the expert's labels: near and in turn 1, faster means more steering."""
+    from car_agent.core import Observation
+    from car_agent.sim import Simulator, Teacher
+
+    def lap_2_steering(plan: str) -> np.ndarray:
+        sim = Simulator(NO_EFFECTS)
+        teacher = Teacher(sim, plan)
+        blank = np.zeros((1, 1, 3), np.uint8)
+        rows, seq = [], 0
+        while len(sim.laps) < 2 and sim.time < 80:
+            seq += 1
+            cmd = teacher(Observation(blank, sim.time, seq))
+            sim.actuate(cmd)
+            if sim.truth().lap == 2:
+                rows.append((sim.progress, cmd.steering))
+            sim.step(0.05)
+        return np.array(rows)
+
+    def mean_in(rows: np.ndarray, lo: float, hi: float) -> float:
+        sel = (rows[:, 0] > lo) & (rows[:, 0] < hi)
+        return float(rows[sel, 1].mean())
+
+    slow, fast, expert = (lap_2_steering(p) for p in ("slow", "fast", "expert"))
+    # Straight before turn 1 (it starts at 1.775 m): the faster teacher already turns in.
+    approach = [mean_in(r, 1.3, 1.5) for r in (slow, fast, expert)]
+    assert approach[0] < approach[1] < approach[2] and approach[2] > approach[0] + 0.08
+    # In the turn: steeper at speed (understeer and slip).
+    assert mean_in(expert, 2.2, 2.6) > mean_in(slow, 2.2, 2.6) + 0.05
