@@ -61,6 +61,8 @@ class LiveStack:
     data_dir: Path
     log_dir: Path
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    server_cmd: list[str] = field(default_factory=list)
+    restarts: int = 0
 
     @property
     def headers(self) -> dict[str, str]:
@@ -96,6 +98,18 @@ class LiveStack:
             lambda: (c := self.car(car_id))["connected"] and c["last_seq"] is not None,
         )
         return proc
+
+    def stop_server(self) -> None:
+        """Stop the server process (the cars keep running and try to reconnect)."""
+        server = self.procs[0]
+        stop_process(server)
+
+    def start_server(self) -> None:
+        """Start the server again on the same port and data dir; return once it answers."""
+        self.restarts += 1
+        self.procs[0] = _spawn(self.server_cmd, self.log_dir / f"server-{self.restarts}.log")
+        health = f"{self.base_url}/api/health"
+        _wait(self, "server health", lambda: httpx.get(health, timeout=1).status_code == 200)
 
     def stop_car(self, proc: subprocess.Popen[bytes]) -> None:
         stop_process(proc)
@@ -152,7 +166,7 @@ def start_stack(root: Path, car_id: str = CAR_ID) -> LiveStack:
     port = free_port()
     base_url = f"http://127.0.0.1:{port}"
     server_cmd = _drivelab("server", "--host", "127.0.0.1", "--port", str(port), "--data-dir", str(data_dir))
-    stack = LiveStack(base_url, "", car_id, data_dir, log_dir)
+    stack = LiveStack(base_url, "", car_id, data_dir, log_dir, server_cmd=server_cmd)
     stack.procs.append(_spawn(server_cmd, log_dir / "server.log"))
     try:
         _wait(

@@ -1,6 +1,7 @@
 """The dashboard against a real `drivelab server` with a simulated car (`drivelab car --backend sim`).
 
-Set DRIVELAB_SCREENSHOT=<path.png> to also save the operator-flow screenshot there (docs/img/dashboard.png).
+Set DRIVELAB_SCREENSHOT_DIR=docs/img to also save the documentation's screenshots there
+(dashboard.png from the operator flow, dashboard-two-cars.png from the several-cars test).
 """
 
 from __future__ import annotations
@@ -41,6 +42,22 @@ def wait_number(
         timeout=timeout_ms,
     )
     return number(card.get_by_test_id(testid))
+
+
+def save_docs_screenshot(page: Any, name: str) -> None:
+    """With DRIVELAB_SCREENSHOT_DIR set, save the page down to its help line as <dir>/<name>."""
+    folder = os.environ.get("DRIVELAB_SCREENSHOT_DIR")
+    if not folder:
+        return
+    bottom = page.locator(".help").bounding_box()
+    assert bottom is not None
+    clip = {
+        "x": 0,
+        "y": 0,
+        "width": page.viewport_size["width"],
+        "height": bottom["y"] + bottom["height"] + 16,
+    }
+    page.screenshot(path=str(Path(folder) / name), clip=clip)
 
 
 def open_dashboard(page: Any, stack: LiveStack) -> Any:
@@ -88,13 +105,7 @@ def test_operator_flow_live_frames_mode_recording_estop(page: Any, stack: LiveSt
     shot = tmp_path / "dashboard.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 10_000
-    if os.environ.get("DRIVELAB_SCREENSHOT"):
-        bottom = page.locator(".help").bounding_box()
-        assert bottom is not None
-        height = bottom["y"] + bottom["height"] + 16
-        page.screenshot(
-            path=os.environ["DRIVELAB_SCREENSHOT"], clip={"x": 0, "y": 0, "width": 1280, "height": height}
-        )
+    save_docs_screenshot(page, "dashboard.png")
     session_id = stack.car()["recording"]["session_id"]
     record.click()
     expect(record).to_have_attribute("aria-pressed", "false")
@@ -179,6 +190,7 @@ def test_rest_errors_are_shown_to_the_operator(page: Any, stack: LiveStack) -> N
 def test_several_cars_get_one_card_each_and_estop_all_stops_every_one(page: Any, stack: LiveStack) -> None:
     from playwright.sync_api import expect
 
+    page.set_viewport_size({"width": 1500, "height": 900})
     open_dashboard(page, stack)
     second = stack.start_car("sim-2")
     try:
@@ -192,6 +204,7 @@ def test_several_cars_get_one_card_each_and_estop_all_stops_every_one(page: Any,
         for car_id in (stack.car_id, "sim-2"):
             expect(card_of(page, car_id).get_by_test_id("estop-state")).to_have_text("E-STOPPED")
             assert stack.car(car_id)["estopped"] is True
+        save_docs_screenshot(page, "dashboard-two-cars.png")
     finally:
         stack.stop_car(second)
     # The server keeps the card of a car that went away, marked offline.
@@ -225,3 +238,19 @@ def test_gamepad_drives_in_user_mode_and_b_stops(page: Any, stack: LiveStack) ->
     expect(card.get_by_test_id("estop-state")).to_have_text("E-STOPPED")
     expect(card.get_by_test_id("applied-throttle")).to_have_text("0.00")
     assert stack.car()["estopped"] is True
+
+
+def test_dashboard_reconnects_after_a_server_restart(page: Any, stack: LiveStack) -> None:
+    from playwright.sync_api import expect
+
+    card = open_dashboard(page, stack)
+    stack.stop_server()
+    try:
+        expect(page.get_by_test_id("ws-state")).to_have_text("reconnecting")
+    finally:
+        stack.start_server()
+    expect(page.get_by_test_id("ws-state")).to_have_text("live", timeout=LIVE_TIMEOUT_MS)
+    # The car comes back too (its own link reconnects) and frames flow to the same card again.
+    expect(card.get_by_test_id("car-link")).to_have_text("car online", timeout=LIVE_TIMEOUT_MS)
+    seq = wait_number(page, card, "frame-seq", ">=", 0)
+    wait_number(page, card, "frame-seq", ">", seq)
