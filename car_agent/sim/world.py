@@ -73,14 +73,14 @@ class Simulator:
         self._lap_infractions = 0
         self._laps_done = 0
         self._lap_start = 0.0
-        self._odometer = 0.0
         self._yaw_rate = 0.0
         self._held_until = -1.0
         self.frame_seq: int | None = None  # the last camera frame's seq, stamped on events
         x, y, h = self.track.pose_at(cfg.start_progress)
         self.car.place(x, y, h)
         self._progress, self._lateral, self._track_heading = self.track.locate(x, y)
-        self._odometer = cfg.start_progress if abs(cfg.start_progress) < self.track.length else 0.0
+        # Progress since the line: the first lap event comes at the first crossing, wherever the car starts.
+        self._odometer = cfg.start_progress % self.track.length
         half_w, half_l = cfg.car.body_width / 2, cfg.car.body_length / 2
         self._half_body = (half_w, half_l)
         self._edge = self.track.width / 2
