@@ -171,6 +171,11 @@ class CarAgent:
                     wire.Ack(command_id=msg.id, ok=False, error=str(exc)[:1000], state=self.state())
                 )
                 return
+            except Exception as exc:  # a bug must still answer the operator, and never kill the link
+                log.exception("command %s (%s) failed", msg.id, msg.command.kind)
+                error = f"internal error: {type(exc).__name__}: {exc}"[:1000]
+                self.link.send(wire.Ack(command_id=msg.id, ok=False, error=error, state=self.state()))
+                return
             self.link.send(wire.Ack(command_id=msg.id, ok=True, state=self.state()))
 
     def execute(self, cmd: wire.AnyCommand) -> None:
@@ -255,7 +260,10 @@ class CarAgent:
     def _sink(self, record: StepRecord) -> None:
         if self._arm_on_link and self.guard.link_ok():
             self._arm_on_link = False
-            self.guard.arm()
+            try:
+                self.guard.arm()
+            except GuardError as exc:  # the link went away between the check and the arming
+                log.warning("not armed at start: %s", exc)
             self.link.send(wire.StateReport(state=self.state()))
         decision = self.pilot.decision_for(record.obs.seq)
         header = wire.FrameHeader(

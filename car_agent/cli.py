@@ -93,6 +93,7 @@ def run_car(args: argparse.Namespace) -> int:
     """Build and run the agent until SIGINT/SIGTERM (or --max-frames); returns an exit code."""
     from car_agent.agent import AgentConfig, CarAgent
     from car_agent.core import CarBackend, Clock, Pilot
+    from car_agent.drive import DriveLoopError
     from car_agent.link import LinkConfig, LinkError, car_ws_url
     from car_agent.pilots.modes import ModePilotError
     from car_agent.pilots.onnx import ModelLoadError, load_model_dir
@@ -163,7 +164,11 @@ def run_car(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     log.info("car %s (%s, boot %s) -> %s", config.car_id, args.backend, agent.boot_id, args.server)
-    stats = agent.run(stop, max_frames=args.max_frames)
+    try:
+        stats = agent.run(stop, max_frames=args.max_frames)
+    except DriveLoopError as exc:
+        print(f"drivelab car: stopped: {exc}", file=sys.stderr)
+        return 1
     summary = {
         **stats.summary(),
         "spool": vars(agent.spool.stats()),

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import itertools
+import json
+import os
+import subprocess
+import sys
 from typing import Any
 
 import httpx
@@ -164,3 +168,24 @@ def test_spool_replays_across_dropped_links_with_no_loss_and_no_duplicates(live_
     assert len(seqs) >= 35
     assert {f["segment"] for f in frames} == {agent.boot_id}
     assert min(held) >= 4  # each outage left frames in the spool, and all of them reached the session
+
+
+def test_drivelab_car_command_streams_the_simulated_car(live_server: Any) -> None:
+    """`drivelab car --backend sim` as its own process: the same path as a real car."""
+    env = {**os.environ, "DRIVELAB_CAR_TOKEN": live_server.car_token("sim-cli")}
+    cmd = [sys.executable, "-m", "drivelab", "car", "--server", live_server.base_url, "--backend", "sim"]
+    cmd += ["--car-id", "sim-cli", "--max-frames", "40", "--json"]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    assert figures["frames"] == 40 and figures["pilot_errors"] == 0
+    assert figures["spool"]["dropped"] == 0 and figures["spool"]["held"] == 0  # every frame acknowledged
+    car = car_public(live_server.base_url, live_server.headers, "sim-cli")
+    assert car is not None and car["backend"] == "sim" and car["last_seq"] == 40
+
+
+def test_drivelab_car_refuses_a_missing_token(live_server: Any) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "DRIVELAB_CAR_TOKEN"}
+    cmd = [sys.executable, "-m", "drivelab", "car", "--server", live_server.base_url]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 2 and "--token" in out.stderr
