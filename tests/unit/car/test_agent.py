@@ -181,3 +181,15 @@ def test_model_push_hot_swaps_and_a_bad_push_keeps_the_old_model() -> None:
     finally:
         srv.httpd.shutdown()
         srv.httpd.server_close()
+
+
+def test_artificial_delay_shows_in_every_frames_latency() -> None:
+    backend = FakeBackend()
+    with WireServer() as server, running(server, backend, mode="teacher", armed_at_start=True):
+        assert server.command(wire.SetDelay(artificial_delay_ms=120), "d1").ok
+        n = len(server.log.frames)
+        server.wait_for(lambda: len(server.log.frames) > n + 8 or None, what="delayed frames")
+        delayed = [f.header for f in server.log.frames[n + 2 :]]
+        assert all(h.latency_ms is not None and 120.0 <= h.latency_ms < 170.0 for h in delayed)
+        steps = [b.capture_time - a.capture_time for a, b in itertools.pairwise(delayed)]
+        assert min(steps) >= 0.12  # one frame at a time: the next capture waits for the delayed apply
