@@ -90,6 +90,11 @@ class SimBackend:
         with self._lock:
             self.sim.stop_now()
 
+    def reset(self, progress: float | None = None) -> None:
+        """Operator reset: the car at rest on the centreline (at `progress` m, or the nearest point)."""
+        with self._lock:
+            self.sim.reset(progress)
+
     def close(self) -> None:
         with self._lock:
             self.sim.stop_now()

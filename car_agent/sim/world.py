@@ -97,6 +97,24 @@ class Simulator:
         self._queue.clear()
         self.actuator = STOP
 
+    def reset(self, progress: float | None = None) -> None:
+        """Put the car at rest on the centreline (at `progress` or the nearest point), heading along it.
+
+        The operator's reset: no infraction is recorded and no penalty is held; laps and timers go on.
+        """
+        s = self._progress if progress is None else progress % self.track.length
+        x, y, h = self.track.pose_at(s)
+        self.car.place(x, y, h)
+        self.stop_now()
+        self._yaw_rate = 0.0
+        prev = self._progress
+        self._progress, self._lateral, self._track_heading = self.track.locate(x, y)
+        length = self.track.length
+        if progress is None:  # a small move to the nearest point
+            self._odometer += math.remainder(self._progress - prev, length)
+        else:  # moved by hand: the lap being driven stays the same
+            self._odometer = math.floor(self._odometer / length) * length + self._progress
+
     def pending(self) -> list[tuple[float, Command]]:
         """Commands still in the transport delay, as (due time, command), oldest first."""
         return list(self._queue)
@@ -136,8 +154,8 @@ class Simulator:
         odo_prev = self._odometer
         self._odometer = odo_prev + math.remainder(s - prev, length)
         target = (self._laps_done + 1) * length
-        if self._odometer >= target > odo_prev:
-            frac = (target - odo_prev) / max(self._odometer - odo_prev, 1e-12)
+        if self._odometer >= target:  # also after a reset that moved the car over the line
+            frac = min(1.0, max(0.0, (target - odo_prev) / max(self._odometer - odo_prev, 1e-12)))
             t_cross = t - self.params.dt * (1.0 - frac)
             self._laps_done += 1
             self._events.append(

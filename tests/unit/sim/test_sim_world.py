@@ -119,3 +119,18 @@ def test_lap_event_counts_the_infractions_of_its_lap() -> None:
     assert first.lap_time > second.lap_time + 0.4  # the hit, the penalty hold and the restart cost time
     assert second.lap_time == pytest.approx(second.time - first.time)
     assert json.loads(json.dumps(sim.truth().to_dict()))["lap"] == 3
+
+
+def test_operator_reset_is_not_an_infraction() -> None:
+    sim = Simulator()
+    sim.actuate(Command(0.15, 0.5))
+    sim.step(0.6)
+    assert abs(sim.truth().lateral) > 0.02 and sim.truth().speed > 0.5
+    sim.reset()
+    truth = sim.truth()
+    assert abs(truth.lateral) < 0.01 and truth.speed == 0.0 and not truth.held
+    assert sim.events == [] and sim.pending() == []
+    sim.reset(progress=16.5)  # back to just before the line: the next crossing completes lap 1
+    sim.actuate(Command(0.0, 0.4))
+    sim.step(2.0)
+    assert [lap.lap for lap in sim.laps] == [1]
