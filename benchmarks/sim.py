@@ -2,7 +2,8 @@
 
 Full loop = the car agent's DriveLoop under a VirtualClock: 200 Hz physics, the expert teacher, and the camera
 renderer with every effect on (sensor noise, motion blur, lighting drift), 20 Hz decisions, 24 ms nominal
-compute (the paper's Raspberry Pi 4). Also timed alone: the renderer, and physics + teacher without frames.
+compute (the paper's Raspberry Pi 4). Also timed: the renderer alone, physics + teacher without frames, and
+the full loop with the predictive teacher (100 ms delay, pipelined).
 Figures are medians over repeats, measured in this one run. Last line: one JSON object.
 """
 
@@ -29,11 +30,16 @@ from car_agent.sim import SimConfig, make_sim  # noqa: E402
 HZ = 20.0
 
 
-def full_loop(frames: int, speed: str, seed: int) -> float:
+def full_loop(frames: int, speed: str, seed: int, predictive: bool = False) -> float:
     """Frames per second of DriveLoop + VirtualClock + SimBackend (all effects) + teacher."""
-    car = make_sim(SimConfig(seed=seed), speed=speed)
+    delay = DelayConfig(
+        compute="nominal", artificial_delay_s=0.1 if predictive else 0.0, pipelined=predictive
+    )
+    car = make_sim(
+        SimConfig(seed=seed), speed=speed, predictive=predictive, latency_s=0.124 if predictive else 0.024
+    )
     car.sim.renderer  # build the textures before timing  # noqa: B018
-    loop = DriveLoop(car.backend, car.teacher, car.clock, hz=HZ, delay=DelayConfig(compute="nominal"))
+    loop = DriveLoop(car.backend, car.teacher, car.clock, hz=HZ, delay=delay)
     t0 = time.perf_counter()
     stats = loop.run(max_frames=frames)
     wall = time.perf_counter() - t0
@@ -76,11 +82,13 @@ def main() -> int:
     full = [full_loop(frames, args.speed, seed) for seed in range(repeats)]
     render = [render_only(frames // 2, seed) for seed in range(repeats)]
     physics = [physics_and_teacher(frames // 2, args.speed, seed) for seed in range(repeats)]
+    predictive = [full_loop(frames // 2, args.speed, seed, predictive=True) for seed in range(repeats)]
     fps = statistics.median(full)
     rows = [
         ("full loop (physics 200 Hz + teacher + render, all effects)", fps, full),
         ("render alone (all effects)", statistics.median(render), render),
         ("physics + teacher (no frames)", statistics.median(physics), physics),
+        ("full loop, predictive teacher, 100 ms delay, pipelined", statistics.median(predictive), predictive),
     ]
     print(f"sim benchmark: one core, {frames} frames x {repeats} repeats, teacher {args.speed!r}, {HZ:g} Hz")
     print(f"{'what':62s} {'frames/s':>10} {'x real time':>12} {'min..max':>16}")
@@ -94,6 +102,7 @@ def main() -> int:
         "realtime_factor": round(fps / HZ, 1),
         "render_frames_per_s": round(statistics.median(render), 1),
         "physics_teacher_frames_per_s": round(statistics.median(physics), 1),
+        "predictive_frames_per_s": round(statistics.median(predictive), 1),
         "physics_hz": 200,
         "speed": args.speed,
         "frames": frames,

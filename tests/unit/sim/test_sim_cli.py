@@ -34,6 +34,26 @@ def test_sim_drive_table_with_delay_and_hits(capsys: pytest.CaptureFixture[str])
     assert "infractions 0," not in summary  # 2 m/s with 174 ms latency: spatially far too late
 
 
+def test_sim_drive_pipelined_keeps_20_hz(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "sim",
+        "drive",
+        "--laps",
+        "1",
+        "--speed",
+        "fast",
+        "--delay-ms",
+        "100",
+        "--pipelined",
+        "--no-effects",
+    ]
+    assert main([*argv, "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["loop"]["decision_hz"] == pytest.approx(20.0, rel=0.02)
+    assert out["loop"]["latency_ms_p50"] == pytest.approx(124.0)
+    assert out["settings"]["pipelined"] is True
+
+
 def test_bad_arguments_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "drive", "--speed", "warp"]) == 2
     assert "speed must be slow, fast, expert or a number" in capsys.readouterr().err
