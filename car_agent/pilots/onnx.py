@@ -30,7 +30,7 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import urljoin
+from urllib.parse import urljoin, urlsplit
 
 import cv2
 import numpy as np
@@ -250,6 +250,9 @@ def load_model_dir(path: str | Path, model_id: str | None = None) -> OnnxPilot:
 def load_model_from_url(cmd: wire.LoadModel, server: str, token: str, timeout_s: float = 30.0) -> OnnxPilot:
     """Download the artifact zip (relative URLs are on `server`) with the car token, check and warm it up."""
     url = urljoin(server.rstrip("/") + "/", cmd.url)
+    if urlsplit(url)[:2] != urlsplit(server)[:2]:
+        # the car token goes to the car's own server only, never to wherever a URL points
+        raise ModelLoadError(f"model URL {url} is not on the server {server}")
     req = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
     try:
         with urllib.request.urlopen(req, timeout=timeout_s) as resp:

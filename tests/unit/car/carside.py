@@ -14,7 +14,9 @@ from typing import TypeVar
 
 import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
 
 from car_agent import wire
 from car_agent.core import STOP, Command, Observation
@@ -83,6 +85,8 @@ class WireServer:
         self.acking = threading.Event()
         self.acking.set()
         self.refusing = threading.Event()  # close every new connection at once (server "down")
+        self.files: dict[str, bytes] = {}  # plain HTTP GETs of these paths are answered (model downloads)
+        self.file_token = ""
         self.port = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: Server | None = None
@@ -117,12 +121,28 @@ class WireServer:
     async def _serve(self) -> None:
         self._loop = asyncio.get_running_loop()
         async with serve(
-            self._handle, "127.0.0.1", 0, max_size=wire.MAX_MESSAGE_BYTES, close_timeout=0.2
+            self._handle,
+            "127.0.0.1",
+            0,
+            max_size=wire.MAX_MESSAGE_BYTES,
+            close_timeout=0.2,
+            process_request=self._http,
         ) as server:
             self._server = server
             self.port = next(iter(server.sockets)).getsockname()[1]
             self._ready.set()
             await server.wait_closed()
+
+    def _http(self, conn: ServerConnection, request: Request) -> Response | None:
+        """Serve `files` to plain GETs with the right bearer token; let websocket upgrades through."""
+        if request.headers.get("Upgrade", "").lower() == "websocket":
+            return None
+        body = self.files.get(request.path)
+        if body is None:
+            return conn.respond(404, "not found")
+        if request.headers.get("Authorization") != f"Bearer {self.file_token}":
+            return conn.respond(401, "bad token")
+        return Response(200, "OK", Headers([("Content-Length", str(len(body)))]), body)
 
     async def _handle(self, ws: ServerConnection) -> None:
         if self.refusing.is_set():

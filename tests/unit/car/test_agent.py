@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import threading
@@ -16,7 +17,7 @@ from car_agent.agent import AgentConfig, CarAgent, event_from_sim
 from car_agent.core import Command, Observation
 from car_agent.link import LinkConfig
 from tests.unit.car.carside import FakeBackend, WireServer
-from tests.unit.car.onnx_models import ArtifactServer, artifact_zip, card_for, mean_model
+from tests.unit.car.onnx_models import artifact_zip, card_for, mean_model
 
 
 class Teacher:
@@ -149,38 +150,31 @@ def test_sim_events_become_wire_events() -> None:
 def test_model_push_hot_swaps_and_a_bad_push_keeps_the_old_model() -> None:
     good = mean_model("NHWC", 1, 120, 160)  # steering = mean pixel / 255
     other = mean_model("NHWC", 1, 60, 160)
-    srv = ArtifactServer(artifact_zip(good, card_for(good, model_id="m1")), "t")
-    srv.thread.start()
     backend = FakeBackend(size=(120, 160))
-    try:
-        with WireServer() as server, running(server, backend, armed_at_start=True, throttle=0.2) as agent:
-            sha = hashlib.sha256(good).hexdigest()
-            server.send(
-                wire.CommandMessage(
-                    id="L1", command=wire.LoadModel(model_id="m1", url=srv.url + "/a.zip", sha256=sha)
-                )
-            )
-            ack = server.wait_for(lambda: server._ack("L1"), timeout=10.0, what="load ack")
-            assert ack.ok and ack.state is not None and ack.state.model_id == "m1"
-            assert server.command(wire.SetMode(mode="pilot_steering"), "M1").ok
-            n = len(server.log.frames)
-            server.wait_for(lambda: len(server.log.frames) > n + 5 or None, what="piloted frames")
-            h = server.log.frames[-1].header
-            assert h.mode == "pilot_steering"
-            assert h.pilot_steering == pytest.approx((h.seq % 256) / 255, abs=1e-3)
-            assert h.throttle == pytest.approx(0.2)
-            # a push whose checksum is wrong is refused and the car keeps driving the old model
-            bad = wire.LoadModel(
-                model_id="m2", url=srv.url + "/a.zip", sha256=hashlib.sha256(other).hexdigest()
-            )
-            server.send(wire.CommandMessage(id="L2", command=bad))
-            ack = server.wait_for(lambda: server._ack("L2"), timeout=10.0, what="refusal")
-            assert not ack.ok and ack.error is not None and "sha256" in ack.error
-            assert agent.state().model_id == "m1" and agent.state().mode == "pilot_steering"
-            assert not server.command(wire.SetMode(mode="pilot"), "M2").ok  # m1 predicts no throttle
-    finally:
-        srv.httpd.shutdown()
-        srv.httpd.server_close()
+    with WireServer() as server, running(server, backend, armed_at_start=True, throttle=0.2) as agent:
+        server.files["/models/m1.zip"] = artifact_zip(good, card_for(good, model_id="m1"))
+        server.file_token = "t"  # the car's token, which the agent downloads with
+        sha = hashlib.sha256(good).hexdigest()
+        load = wire.LoadModel(model_id="m1", url="/models/m1.zip", sha256=sha)
+        server.send(wire.CommandMessage(id="L1", command=load))
+        ack = server.wait_for(lambda: server._ack("L1"), timeout=10.0, what="load ack")
+        assert ack.ok and ack.state is not None and ack.state.model_id == "m1"
+        assert server.command(wire.SetMode(mode="pilot_steering"), "M1").ok
+        n = len(server.log.frames)
+        server.wait_for(lambda: len(server.log.frames) > n + 5 or None, what="piloted frames")
+        h = server.log.frames[-1].header
+        assert h.mode == "pilot_steering"
+        assert h.pilot_steering == pytest.approx((h.seq % 256) / 255, abs=1e-3)
+        assert h.throttle == pytest.approx(0.2)
+        # pushes that fail (wrong checksum, another host) are refused; the car keeps driving the old model
+        bad = wire.LoadModel(model_id="m2", url="/models/m1.zip", sha256=hashlib.sha256(other).hexdigest())
+        elsewhere = wire.LoadModel(model_id="m3", url="http://198.51.100.7/m.zip", sha256=sha)
+        for cid, cmd, why in (("L2", bad, "sha256"), ("L3", elsewhere, "not on the server")):
+            server.send(wire.CommandMessage(id=cid, command=cmd))
+            ack = server.wait_for(functools.partial(server._ack, cid), timeout=10.0, what="refusal")
+            assert not ack.ok and ack.error is not None and why in ack.error
+        assert agent.state().model_id == "m1" and agent.state().mode == "pilot_steering"
+        assert not server.command(wire.SetMode(mode="pilot"), "M2").ok  # m1 predicts no throttle
 
 
 def test_artificial_delay_shows_in_every_frames_latency() -> None:
