@@ -28,13 +28,13 @@ class ServerSettings(BaseSettings):
     operator_token: str | None = None
     heartbeat_interval_s: float = Field(0.1, gt=0.0, le=0.25)  # the car's watchdog trips at 0.5 s
     command_timeout_s: float = Field(2.0, gt=0.0, le=30.0)
-    # Longest a frame waits before its group commit starts; fsync batches form while the previous one runs.
-    commit_interval_s: float = Field(0.02, ge=0.0, le=1.0)
+    # Group-commit window: frames wait this long for their fsync. An fdatasync costs ~100 us of CPU whatever
+    # it covers, so at 20 Hz per car 0.1 s puts ~2 frames in each (0.02 s: one each; +25 % server CPU).
+    commit_interval_s: float = Field(0.1, ge=0.0, le=1.0)
     # Per car, frame_acks go out at most this often (cumulative, so nothing is lost by pacing them).
     ack_interval_s: float = Field(0.1, ge=0.0, le=1.0)
-    ws_impl: Literal["auto", "websockets", "websockets-sansio", "wsproto"] = (
-        "auto"  # uvicorn's websocket stack
-    )
+    # uvicorn's websocket stack ("auto" is websockets-sansio here: lower latency than legacy websockets)
+    ws_impl: Literal["auto", "websockets", "websockets-sansio", "wsproto"] = "auto"
     sync_threads: int = Field(4, ge=1, le=64)
     viewer_telemetry_hz: float = Field(5.0, gt=0.0, le=50.0)
     viewer_queue_frames: int = Field(2, ge=1, le=64)  # per viewer and car: unsent latest frames kept
