@@ -240,20 +240,21 @@ class CarAgent:
         ).start()
 
     def _load_model(self, command_id: str, cmd: wire.LoadModel) -> None:
+        error: str | None = None
         try:
-            model = self._model_loader(cmd)
-            self.pilot.swap_model(model)
+            self.pilot.swap_model(self._model_loader(cmd))
         except (ModelLoadError, ModePilotError) as exc:
+            error = str(exc)[:1000]
             log.error("model %s refused: %s (keeping %s)", cmd.model_id, exc, self.pilot.model_name())
-            self.link.send(
-                wire.Ack(command_id=command_id, ok=False, error=str(exc)[:1000], state=self.state())
-            )
-            return
+        except Exception as exc:  # whatever went wrong, the old model stays and the operator hears why
+            error = f"internal error: {type(exc).__name__}: {exc}"[:1000]
+            log.exception("model %s failed to load (keeping %s)", cmd.model_id, self.pilot.model_name())
         finally:
-            self._loading.release()
-        log.info("model %s loaded", cmd.model_id)
-        self.link.send(wire.Ack(command_id=command_id, ok=True, state=self.state()))
-        self.link.send(wire.Event(kind="model", source="car", time=self.clock.now(), detail=cmd.model_id))
+            self._loading.release()  # before the ack, so a push right after it is not refused as busy
+        self.link.send(wire.Ack(command_id=command_id, ok=error is None, error=error, state=self.state()))
+        if error is None:
+            log.info("model %s loaded", cmd.model_id)
+            self.link.send(wire.Event(kind="model", source="car", time=self.clock.now(), detail=cmd.model_id))
 
     # ---- the drive loop's sink --------------------------------------------------------------------------
 
