@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import random
@@ -246,6 +247,7 @@ def main() -> int:
     )
     seconds = args.seconds or (3.0 if args.quick else 8.0)
     jpeg = make_jpeg()
+    gc.freeze()  # like the server: keep start-up objects out of full collections (30 ms stalls otherwise)
     tmp = Path(tempfile.mkdtemp(prefix="drivelab-ingest-"))
     server = ServerProc(tmp / "data")
     rows = []

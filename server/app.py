@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -70,6 +71,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         app.state.hub = hub
         app.state.readers = readers
         await hub.start()
+        # Everything built so far (modules, app, ORM) lives as long as the process: keep it out of the
+        # cyclic GC's full collections, which otherwise scan ~100k objects and stall every car for ~30 ms.
+        gc.freeze()
         try:
             yield
         finally:
