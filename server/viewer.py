@@ -113,8 +113,13 @@ async def viewer_endpoint(ws: WebSocket) -> None:
     sender = asyncio.create_task(viewer.run_sender())
     try:
         while True:
-            text = await ws.receive_text()
+            event = await ws.receive()
+            if event["type"] == "websocket.disconnect":
+                break
+            text = event.get("text")
             try:
+                if text is None:
+                    raise ViewerMessageError("binary messages are not accepted from viewers")
                 msg = parse_viewer_message(text)
             except ViewerMessageError as exc:
                 log.warning("viewer message refused: %s", exc)

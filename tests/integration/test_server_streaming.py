@@ -160,3 +160,18 @@ def test_a_stalled_viewer_skips_frames_and_never_blocks_the_car(live_server: Liv
             assert 0 < frames < n / 2, frames
 
     asyncio.run(run())
+
+
+def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -> None:
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url("car-j"), "car-j") as car,
+            connect(live_server.viewer_url(), compression=None) as viewer,
+        ):
+            await viewer.send(b"\x00\x01binary")
+            await viewer.send("not json")
+            await viewer.send(json.dumps({"type": "teleport", "car_id": "car-j"}))
+            await viewer.send(json.dumps({"type": "estop", "car_id": "car-j"}))
+            await car.wait_command("estop")
+
+    asyncio.run(run())
