@@ -12,6 +12,7 @@ import asyncio
 import logging
 import os
 import secrets
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -52,6 +53,8 @@ def _sync_all(batch: list[ActiveRecording]) -> list[int | BaseException]:
     for a in batch:
         try:
             out.append(a.writer.sync())
+        except rec.WriterClosedError:
+            out.append(a.writer.durable)  # stopped meanwhile: close() synced everything
         except (OSError, rec.RecordingError) as exc:
             out.append(exc)
     return out
@@ -89,6 +92,7 @@ class Recorder:
         trash_dir.mkdir(parents=True, exist_ok=True)
         self.active: dict[str, ActiveRecording] = {}  # by car_id
         self._threads = sync_threads
+        self._start_lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
         self._dirty: set[str] = set()
         self._progress_at = time.monotonic()
@@ -96,7 +100,11 @@ class Recorder:
     # ---- lifecycle ----------------------------------------------------------------------------------
 
     def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
-        """Open a new session for car_id; raises AlreadyRecording."""
+        """Open a new session for car_id; raises AlreadyRecording. Thread-safe (REST runs it in a pool)."""
+        with self._start_lock:
+            return self._start(car_id, state, source)
+
+    def _start(self, car_id: str, state: CarState | None, source: str) -> SessionRow:
         if car_id in self.active:
             raise AlreadyRecording(f"car {car_id} is already recording {self.active[car_id].session_id}")
         session_id = new_session_id()
