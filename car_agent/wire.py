@@ -266,7 +266,7 @@ class LoadModel(_Msg):
 
     kind: Literal["load_model"] = "load_model"
     model_id: ModelId
-    url: Annotated[str, Field(min_length=1, max_length=2000)]  # absolute, or a path on the server
+    url: Annotated[str, Field(min_length=1, max_length=2000)]  # a path on the server (or its absolute URL)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]  # of model.onnx
 
 
