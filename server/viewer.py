@@ -20,7 +20,8 @@ from fastapi import WebSocket, WebSocketDisconnect
 
 from car_agent import wire
 from server.auth import AuthError
-from server.hub import CarHub, CarNotConnected, LiveFrame
+from server.hub import CarHub, CarNotConnected
+from server.live import LiveFrame
 
 log = logging.getLogger(__name__)
 
