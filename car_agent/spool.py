@@ -80,8 +80,9 @@ class Spool:
             self._added += 1
             self._dropped += dropped
             total = self._dropped
-        if dropped:
-            log.warning("spool full: dropped %d unacknowledged frame(s) (%d dropped in all)", dropped, total)
+        if dropped and (total - dropped < 1 <= total or _crossed_power_of_ten(total - dropped, total)):
+            # rate-limited: a long outage drops a frame per capture, which must not flood the log
+            log.warning("spool full: dropping the oldest unacknowledged frames (%d dropped in all)", total)
         return dropped
 
     def ack(self, upto_seq: int) -> int:
@@ -118,6 +119,12 @@ class Spool:
             return SpoolStats(
                 self._added, self._acked, self._dropped, len(self._frames), self._bytes, self._acked_upto
             )
+
+
+def _crossed_power_of_ten(before: int, after: int) -> bool:
+    """True when a counter went past 10, 100, 1000, ... (or another multiple of 1000) in this step."""
+    marks = [10**k for k in range(1, 4)]
+    return any(before < m <= after for m in marks) or after // 1000 > before // 1000
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,10 @@ def test_full_spool_drops_oldest_and_counts(caplog: pytest.LogCaptureFixture) ->
             sp.add(seq, b"x" * 10)
     assert [s for s, _ in sp.after(-1)] == [2, 3, 4]
     assert sp.stats().dropped == 2
-    assert "dropped" in caplog.text
+    assert caplog.text.count("spool full") == 1  # rate-limited: the first drop, then at 10, 100, ...
+    for seq in range(5, 20):
+        sp.add(seq, b"x" * 10)
+    assert sp.stats().dropped == 17 and caplog.text.count("spool full") == 2
 
 
 def test_byte_bound_drops_enough_old_frames() -> None:
