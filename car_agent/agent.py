@@ -148,7 +148,7 @@ class CarAgent:
         return self.loop.period + d.artificial_delay_s + compute
 
     def _on_link_state(self, connected: bool) -> None:
-        log.info("link %s", "connected" if connected else "lost")
+        log.debug("link %s", "connected" if connected else "lost")
 
     def _on_trip(self, reason: str) -> None:
         self.link.send(wire.Event(kind="watchdog", source="car", time=self.clock.now(), detail=reason))
