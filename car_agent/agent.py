@@ -49,6 +49,18 @@ class AgentConfig:
     spool_bytes: int = 64 * 1024 * 1024
     frame_queue: int = 64
 
+    def __post_init__(self) -> None:
+        if self.mode not in wire.MODES:
+            raise ValueError(f"mode must be one of {wire.MODES}, got {self.mode!r}")
+        if not -1.0 <= self.throttle <= 1.0:
+            raise ValueError(f"throttle must be in [-1, 1], got {self.throttle}")
+        for name in ("heartbeat_timeout_s", "stall_timeout_s", "user_timeout_s"):
+            value = getattr(self, name)
+            if not 0.05 <= value <= 10.0:
+                raise ValueError(f"{name} must be in [0.05, 10] s, got {value}")
+        if min(self.spool_frames, self.spool_bytes, self.frame_queue) < 1:
+            raise ValueError("spool_frames, spool_bytes and frame_queue must be positive")
+
 
 class CarAgent:
     """One car: run() drives until stopped; the link thread calls handle() for each server message."""

@@ -147,7 +147,9 @@ def run_car(args: argparse.Namespace) -> int:
         agent = CarAgent(
             config,
             backend,
-            LinkConfig(server=args.server, token=args.token),
+            LinkConfig(
+                server=args.server, token=args.token, dead_after_s=max(2.0, 4 * args.heartbeat_timeout)
+            ),
             teacher=teacher,
             label_from_teacher=is_sim,
             events=events,

@@ -210,6 +210,8 @@ class Link:
             except InvalidURI as exc:
                 log.error("link: bad server URL: %s", exc)
                 return
+            except Exception:  # a bug in a session must not end the link: the car would never reconnect
+                log.exception("link: session failed; reconnecting")
             finally:
                 self._set_connected(False)
                 self._ws = None

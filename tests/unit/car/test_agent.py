@@ -187,3 +187,9 @@ def test_artificial_delay_shows_in_every_frames_latency() -> None:
         assert all(h.latency_ms is not None and 120.0 <= h.latency_ms < 170.0 for h in delayed)
         steps = [b.capture_time - a.capture_time for a, b in itertools.pairwise(delayed)]
         assert min(steps) >= 0.12  # one frame at a time: the next capture waits for the delayed apply
+
+
+def test_agent_config_is_validated() -> None:
+    for bad in ({"throttle": 1.5}, {"heartbeat_timeout_s": 0.0}, {"mode": "turbo"}, {"spool_frames": 0}):
+        with pytest.raises(ValueError):
+            AgentConfig(car_id="c", backend="fake", **bad)  # type: ignore[arg-type]
