@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from car_agent.artifact import CARD_FILE
 from trainer.datasets import DatasetConfig, FrameDataset, build_dataset
 from trainer.errors import EvaluationError
 from trainer.models import Conv3DNet
@@ -41,9 +42,7 @@ class Group:
 def load_group(path: str | Path) -> Group:
     """A folder of fold runs, or one run folder; all runs must share architecture and speed label."""
     p = Path(path)
-    runs = (
-        [p] if (p / "card.json").is_file() else sorted(d for d in p.iterdir() if (d / "card.json").is_file())
-    )
+    runs = [p] if (p / CARD_FILE).is_file() else sorted(d for d in p.iterdir() if (d / CARD_FILE).is_file())
     if not runs:
         raise EvaluationError(f"{p}: no run folders (card.json) found")
     specs = [RunSpec.from_json(load_run(r)[0]["config"]) for r in runs]

@@ -1,9 +1,10 @@
 """A training run end to end: sources -> dataset -> split -> model -> training -> run folder.
 
-A run folder holds ``card.json`` (see `trainer.artifact`), ``weights.pt`` (architecture, input shape
-and the best state dict) and ``model.onnx`` (checked against PyTorch within 1e-4 before the card is
-written). `train_run` can also append machine-readable progress lines to a JSONL file, one JSON object
-per line with an ``event`` of ``start``, ``epoch``, ``done`` or ``error`` (docs/trainer.md).
+A run folder is a model artifact (``card.json`` and ``model.onnx``, written through `car_agent.artifact`)
+plus ``weights.pt`` (architecture, input shape and the best state dict); ``model.onnx`` is checked
+against PyTorch within 1e-4 before the card is written. `train_run` can also append machine-readable
+progress lines to a JSONL file, one JSON object per line with an ``event`` of ``start``, ``epoch``,
+``done`` or ``error`` (docs/trainer.md).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from typing import IO, Any
 import torch
 from torch import nn
 
-from trainer.artifact import CARD_FORMAT, ONNX_FILE, WEIGHTS_FILE, read_artifact, sha256_file, write_card
+from car_agent import artifact
+from car_agent.artifact import CARD_FILE, CARD_FORMAT, ONNX_FILE, read_artifact, sha256_file, write_card
 from trainer.datasets import DatasetConfig, FrameDataset, build_dataset
 from trainer.errors import ArtifactError, TrainerError
 from trainer.export import INPUT_NAME, OUTPUT_NAME, export_onnx, onnx_max_difference
@@ -27,6 +29,8 @@ from trainer.models import build_model, count_parameters
 from trainer.sources import LabelField, RecordSet, open_source
 from trainer.splits import Split, SplitConfig, make_split
 from trainer.training import TrainConfig, evaluate_loss, train
+
+WEIGHTS_FILE = "weights.pt"  # a trainer-side extra of the run folder; the car never reads it
 
 
 @dataclass(frozen=True)
@@ -127,7 +131,7 @@ def train_run(
 ) -> dict[str, Any]:
     """Train one model into `run_dir` (created; must not hold a card); returns the card."""
     out = Path(run_dir)
-    if (out / "card.json").exists():
+    if (out / CARD_FILE).exists():
         raise ArtifactError(f"{out} already holds a run")
     log = ProgressLog(progress_jsonl)
     opened = sources is None
@@ -236,7 +240,10 @@ def _finish_run(
         "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(out / WEIGHTS_FILE)},
         "software": {"torch": torch.__version__},
     }
-    write_card(out, card)
+    try:
+        write_card(out, card)
+    except artifact.ArtifactError as exc:  # a card this module built must satisfy the contract
+        raise ArtifactError(f"{out}: {exc}") from exc
     _plot_curves(out / "curves.png", curves)
     return card
 
@@ -249,7 +256,10 @@ def _plot_curves(path: Path, curves: dict[str, Any]) -> None:
 
 def load_run(run_dir: str | Path) -> tuple[dict[str, Any], nn.Module]:
     """(card, model with the best weights, eval mode) of a run folder; checks both sha256 sums."""
-    card, _ = read_artifact(run_dir)
+    try:
+        card = read_artifact(run_dir).card.raw
+    except artifact.ArtifactError as exc:
+        raise ArtifactError(str(exc)) from exc
     wpath = Path(run_dir) / WEIGHTS_FILE
     if sha256_file(wpath) != card.get("weights", {}).get("sha256"):
         raise ArtifactError(f"{wpath} does not match the sha256 in card.json")

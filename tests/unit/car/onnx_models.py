@@ -85,6 +85,11 @@ def card_for(
         },
         "output": {"name": "steering", "channels": ["steering", "throttle"] if throttle else ["steering"]},
         "label_shift_ms": 0.0,
+        "training_data_ids": ["test-session"],
+        "split": {"kind": "random", "seed": 0},
+        "seed": 0,
+        "metrics": {},
+        "created_at": "2025-01-01T00:00:00+00:00",
         "onnx": {"sha256": hashlib.sha256(model).hexdigest()},
     }
 

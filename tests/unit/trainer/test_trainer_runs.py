@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from car_agent.artifact import read_artifact, sha256_file
 from tests.unit.trainer.trainer_synthetic import FIXTURE_TUB
-from trainer.artifact import read_artifact, sha256_file
 from trainer.export import onnx_session
 from trainer.runs import RunSpec, load_run, open_sources, prepare_data, train_run
 from trainer.splits import SplitConfig
@@ -34,9 +34,13 @@ def test_two_epoch_run_writes_an_artifact_onnxruntime_matches(tmp_path: Path) ->
     card = train_run(_spec(speed="slow"), tmp_path / "run", progress=False, progress_jsonl=progress)
     run = tmp_path / "run"
     assert {p.name for p in run.iterdir()} >= {"card.json", "model.onnx", "weights.pt", "curves.png"}
-    card2, onnx_bytes = read_artifact(run)
-    assert onnx_bytes == (run / "model.onnx").read_bytes()
-    assert card2 == card and card["onnx"]["sha256"] == sha256_file(run / "model.onnx")
+    art = read_artifact(run)
+    assert art.onnx == (run / "model.onnx").read_bytes()
+    assert (
+        art.card.raw == card
+        and art.card.model_id == card["model_id"]
+        and card["onnx"]["sha256"] == sha256_file(run / "model.onnx")
+    )
     assert (
         card["input"]["height"] == 120 and card["input"]["layout"] == "NHWC" and card["parameters"] == 816_977
     )
