@@ -16,7 +16,7 @@ import threading
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from car_agent import __version__, wire
 from car_agent.backends.guard import GuardedBackend, GuardError
@@ -29,6 +29,25 @@ from car_agent.pilots.remote import RemoteUserPilot
 from car_agent.spool import FrameStreamer, OutgoingFrame, Spool
 
 log = logging.getLogger(__name__)
+
+
+class CommandRefused(ValueError):
+    """A command this car cannot carry out; the ack says why."""
+
+
+@runtime_checkable
+class Resettable(Protocol):
+    """A backend that can put the car back (the simulator: at rest on the centreline, no infraction)."""
+
+    def reset(self) -> None: ...
+
+
+@runtime_checkable
+class SpeedPlanned(Protocol):
+    """A teacher that drives to a target speed: `plan` is a dataclass with `speed` (m/s) and `profile`."""
+
+    plan: Any
+    fixed_throttle: float | None
 
 
 @dataclass(frozen=True)
@@ -209,18 +228,46 @@ class CarAgent:
         elif isinstance(cmd, wire.SetPilotOptions):
             self._set_options(cmd)
         elif isinstance(cmd, wire.Reset):
-            self.pilot.reset()
-            reset = getattr(self.guard.backend, "reset", None)
-            if callable(reset):
-                reset()
-            self.link.send(wire.Event(kind="reset", source="operator", time=self.clock.now()))
+            self.reset_car()
         elif isinstance(cmd, wire.Record):
             self.recording = cmd.on
             self.session_id = cmd.session_id if cmd.on else None
         else:
             raise ValueError(f"command {cmd.kind} is not handled here")
 
+    def reset_car(self) -> None:
+        """Forget the model's frame history and put the car back; CommandRefused if the backend cannot."""
+        self.pilot.reset()
+        backend = self.guard.backend
+        if not isinstance(backend, Resettable):
+            raise CommandRefused(
+                f"backend {self.config.backend!r} cannot reset the car: put it back on the track by hand "
+                "(the model's frame history was cleared)"
+            )
+        backend.reset()
+        self.link.send(wire.Event(kind="reset", source="operator", time=self.clock.now()))
+
+    def set_teacher_speed(self, speed_m_s: float) -> None:
+        """Make the teacher drive to a constant target speed (m/s); ModePilotError if it cannot."""
+        teacher = self.pilot.teacher
+        if teacher is None:
+            raise ModePilotError("teacher_speed_m_s needs the simulator's teacher; this car has none")
+        plan: Any = getattr(teacher, "plan", None)
+        is_plan = dataclasses.is_dataclass(plan) and not isinstance(plan, type) and hasattr(plan, "speed")
+        if not isinstance(teacher, SpeedPlanned) or not is_plan:
+            raise ModePilotError(f"teacher {teacher.name!r} has no target speed to set")
+        if getattr(plan, "profile", False):
+            # the curvature profile is planned once from the track when the teacher is built
+            raise ModePilotError(
+                f"the teacher follows a curvature speed profile (cap {plan.speed} m/s) fixed at start; "
+                "start the car with a constant --speed to set its speed live"
+            )
+        teacher.plan = dataclasses.replace(plan, speed=float(speed_m_s))  # the plan checks its range
+        teacher.fixed_throttle = None  # a target speed replaces a constant teacher throttle
+
     def _set_options(self, cmd: wire.SetPilotOptions) -> None:
+        if cmd.teacher_speed_m_s is not None:
+            self.set_teacher_speed(cmd.teacher_speed_m_s)
         if cmd.shadow is not None:
             self.pilot.set_shadow(cmd.shadow)
         changes: dict[str, Any] = {}

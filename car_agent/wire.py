@@ -241,6 +241,8 @@ class SetPilotOptions(_Msg):
     pipelined: bool | None = None
     compute: Literal["measured", "nominal"] | None = None
     nominal_compute_ms: Annotated[float, Field(ge=0.0, le=5000.0)] | None = None
+    # the simulator teacher's constant target speed (m/s) in teacher mode and for its labels
+    teacher_speed_m_s: Annotated[float, Field(ge=0.05, le=6.0)] | None = None
 
 
 class EStop(_Msg):
