@@ -42,8 +42,10 @@ def _train(args: argparse.Namespace) -> int:
         dataset = DatasetConfig.with_shift_ms(
             args.label_shift_ms, frames=frames, crop_top=args.crop_top, skip=args.skip, hz=args.hz
         )
-        folds = list(range(args.n_folds)) if args.fold == "all" else [int(args.fold)]
         kind: Any = args.split or ("interleaved" if frames > 1 else "blocks")
+        if kind == "all" and args.fold != "0":
+            return _fail(ValueError("--split all has no folds; leave out --fold"))
+        folds = list(range(args.n_folds)) if args.fold == "all" else [int(args.fold)]
         train_cfg = TrainConfig(
             batch_size=args.batch_size,
             max_epochs=args.epochs,
@@ -83,7 +85,12 @@ def _train(args: argparse.Namespace) -> int:
     except TrainerError as exc:
         return _fail(exc)
     lines = [
-        f"{c['run_dir']}: val MAE {c['metrics']['val_mae']:.4f} best epoch {c['metrics']['best_epoch']}"
+        f"{c['run_dir']}: "
+        + (
+            f"val MAE {c['metrics']['val_mae']:.4f} best epoch {c['metrics']['best_epoch']}"
+            if c["metrics"]["val_mae"] is not None
+            else f"no validation (split all), {c['metrics']['epochs_run']} epochs"
+        )
         for c in cards
     ]
     _emit(args, {"runs": cards}, "\n".join(lines))
@@ -96,7 +103,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     from trainer.reports import plot_bars, write_table
 
     try:
-        table = offpolicy_table([load_group(g) for g in args.groups], _speed_data(args.data))
+        table = offpolicy_table(
+            [load_group(g) for g in args.groups], _speed_data(args.data), novel_skip=args.novel_skip
+        )
     except TrainerError as exc:
         return _fail(exc)
     if args.out:
@@ -119,7 +128,7 @@ def _ood(args: argparse.Namespace) -> int:
 
     try:
         per_fold, distances, aurocs = ood_study(
-            [load_group(g) for g in args.groups], _speed_data(args.data), args.out
+            [load_group(g) for g in args.groups], _speed_data(args.data), args.out, novel_skip=args.novel_skip
         )
     except TrainerError as exc:
         return _fail(exc)
@@ -192,8 +201,9 @@ def _add_train(sub: Any) -> None:
     )
     p.add_argument(
         "--split",
-        choices=["blocks", "interleaved", "random"],
-        help="default: blocks (1 frame) or interleaved periods (3 frames)",
+        choices=["blocks", "interleaved", "random", "all"],
+        help="default: blocks (1 frame) or interleaved periods (3 frames); 'all' trains on every sample "
+        "with no validation and no early stopping, for exactly --epochs epochs (the on-policy model)",
     )
     p.add_argument("--fold", default="0", help="validation fold number, or 'all' for cross-validation")
     p.add_argument("--n-folds", type=int, default=5)
@@ -235,6 +245,13 @@ def add_commands(sub: Any) -> None:
             required=True,
             metavar="SPEED=PATH[,PATH]",
             help="data of one speed label; give the novel speed(s), repeat per speed",
+        )
+        p.add_argument(
+            "--novel-skip",
+            type=int,
+            default=1,
+            help="keep every n-th frame of the novel-speed data (2 = synthetic faster data from the same "
+            "recording: --data fast=SLOW_SESSION --novel-skip 2)",
         )
         p.add_argument("--out", help="write Markdown/CSV/JSON tables and PNG plots here")
         p.add_argument("--json", action="store_true", help="print the tables as JSON")

@@ -8,7 +8,7 @@ and speed label, so the validation fold can be rebuilt; novel-speed data are giv
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,10 +46,19 @@ def load_group(path: str | Path) -> Group:
     if not runs:
         raise EvaluationError(f"{p}: no run folders (card.json) found")
     specs = [RunSpec.from_json(load_run(r)[0]["config"]) for r in runs]
+    if any(s.split.kind == "all" for s in specs):
+        raise EvaluationError(f"{p}: trained on all data (split all): no validation fold to evaluate")
     archs, speeds = {s.architecture for s in specs}, {s.speed for s in specs}
     if len(archs) != 1 or len(speeds) != 1 or None in speeds:
         raise EvaluationError(f"{p}: runs must share one architecture and a speed label (train with --speed)")
     return Group(specs[0].name or p.name, archs.pop(), str(speeds.pop()), runs, specs)
+
+
+def novel_config(config: DatasetConfig, novel_skip: int) -> DatasetConfig:
+    """The group's dataset settings for novel-speed data, keeping every `novel_skip`-th frame more."""
+    if novel_skip < 1:
+        raise EvaluationError(f"novel_skip must be >= 1, got {novel_skip}")
+    return replace(config, skip=config.skip * novel_skip)
 
 
 def _dataset(paths: Sequence[str], config: DatasetConfig, label_field: str) -> FrameDataset:
@@ -72,8 +81,13 @@ def mae(model: nn.Module, ds: FrameDataset, idx: np.ndarray) -> float:
     return total / len(idx)
 
 
-def offpolicy_table(groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]]) -> Table:
-    """MAE on same-speed validation folds and on whole novel-speed data sets, mean across fold models."""
+def offpolicy_table(
+    groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]], novel_skip: int = 1
+) -> Table:
+    """MAE on same-speed validation folds and on whole novel-speed data sets, mean across fold models.
+
+    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data).
+    """
     rows: list[dict[str, Any]] = []
     for arch in dict.fromkeys(g.architecture for g in groups):
         known: list[float] = []
@@ -95,7 +109,7 @@ def offpolicy_table(groups: Sequence[Group], data_by_speed: Mapping[str, Sequenc
                 if speed == g.speed:
                     continue
                 spec = g.specs[0]
-                ds = _dataset(paths, spec.dataset, spec.label_field)
+                ds = _dataset(paths, novel_config(spec.dataset, novel_skip), spec.label_field)
                 idx = np.arange(len(ds))
                 per = [mae(load_run(r)[1], ds, idx) for r in g.runs]
                 rows.append(
@@ -103,6 +117,8 @@ def offpolicy_table(groups: Sequence[Group], data_by_speed: Mapping[str, Sequenc
                         "model type": label,
                         "validation data speed": speed,
                         "folds": len(per),
+                        "samples": len(ds),
+                        "novel_skip": novel_skip,
                         "mean absolute error": float(np.mean(per)),
                         "per fold": per,
                     }
@@ -131,9 +147,15 @@ def offpolicy_table(groups: Sequence[Group], data_by_speed: Mapping[str, Sequenc
 
 
 def ood_study(
-    groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]], plot_dir: str | Path | None = None
+    groups: Sequence[Group],
+    data_by_speed: Mapping[str, Sequence[str]],
+    plot_dir: str | Path | None = None,
+    novel_skip: int = 1,
 ) -> tuple[Table, Table, Table]:
-    """(per-fold results, mean distances as in the paper's table, AUROC per metric and point)."""
+    """(per-fold results, mean distances as in the paper's table, AUROC per metric and point).
+
+    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data).
+    """
     per_fold: list[dict[str, Any]] = []
     panels = []
     for g in groups:
@@ -142,7 +164,7 @@ def ood_study(
         novel_paths = [p for s, ps in data_by_speed.items() if s != g.speed for p in ps]
         if not novel_paths:
             raise EvaluationError(f"{g.name}: give novel-speed data (a speed other than {g.speed!r})")
-        novel = _dataset(novel_paths, g.specs[0].dataset, g.specs[0].label_field)
+        novel = _dataset(novel_paths, novel_config(g.specs[0].dataset, novel_skip), g.specs[0].label_field)
         for fold, (run, spec) in enumerate(zip(g.runs, g.specs, strict=True)):
             _, model = load_run(run)
             if not isinstance(model, Conv3DNet):

@@ -67,7 +67,8 @@ def plot_learning_curves(path: str | Path, curves: dict[str, Any]) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     ax.plot(curves["epoch"], curves["train_loss"], marker="o", label="train")
-    ax.plot(curves["epoch"], curves["val_loss"], marker="o", label="validation")
+    if any(v is not None for v in curves["val_loss"]):  # split all has no validation curve
+        ax.plot(curves["epoch"], curves["val_loss"], marker="o", label="validation")
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE")
     ax.legend()

@@ -159,9 +159,12 @@ def train_run(
             progress=progress,
         )
         device = torch.device(result.device)
-        val_mse, val_mae = evaluate_loss(
-            result.model, ds, split.val, batch_size=256, device=device, precision="fp32"
-        )
+        val_mse: float | None = None
+        val_mae: float | None = None
+        if len(split.val):
+            val_mse, val_mae = evaluate_loss(
+                result.model, ds, split.val, batch_size=256, device=device, precision="fp32"
+            )
         card = _finish_run(
             spec,
             out,
@@ -173,7 +176,10 @@ def train_run(
                 "best_epoch": result.best_epoch,
                 "epochs_run": len(result.epochs),
                 "stopped_early": result.stopped_early,
-                "best_val_loss": result.best_val_loss,
+                "best_val_loss": result.best_val_loss if result.validated else None,
+                "validation": "held-out fold"
+                if result.validated
+                else "none (split all: every sample trains)",
                 "val_mse": val_mse,
                 "val_mae": val_mae,
                 "train_samples_per_s": result.samples_per_s,
@@ -213,7 +219,7 @@ def _finish_run(
     }
     torch.save(weights, out / WEIGHTS_FILE)
     export_onnx(model, ds.input_shape, out / ONNX_FILE)
-    probe = ds.inputs(torch.from_numpy(split.val[:8]))
+    probe = ds.inputs(torch.from_numpy((split.val if len(split.val) else split.train)[:8]))
     metrics["onnx_max_abs_diff"] = onnx_max_difference(out / ONNX_FILE, model, probe)
     now = datetime.now(UTC)
     onnx_sha = sha256_file(out / ONNX_FILE)

@@ -4,6 +4,8 @@
 - ``interleaved``: the time axis is cut into periods and a fifth of each period goes to each fold, in a
   seeded order per period (the paper's multi-frame CV: every fold spans the whole recording).
 - ``random``: a seeded random 80/20 split (the paper's delay study).
+- ``all``: every sample trains, none validates (the on-policy model, after cross-validation chose the
+  epoch count): no validation metrics, no early stopping (docs/trainer.md).
 
 With ``purge`` (default for blocks and interleaved), training samples that share any record — a frame
 or the label — with a validation stretch are dropped, which leaves the gaps that keep overlapping
@@ -19,8 +21,8 @@ import numpy as np
 
 from trainer.errors import SplitError
 
-SplitKind = Literal["blocks", "interleaved", "random"]
-SPLIT_KINDS: tuple[SplitKind, ...] = ("blocks", "interleaved", "random")
+SplitKind = Literal["blocks", "interleaved", "random", "all"]
+SPLIT_KINDS: tuple[SplitKind, ...] = ("blocks", "interleaved", "random", "all")
 
 
 @dataclass(frozen=True)
@@ -66,8 +68,8 @@ class Split:
 
 def fold_of(n: int, config: SplitConfig) -> np.ndarray:
     """(n,) fold number of each sample for blocks or interleaved folds."""
-    if config.kind == "random":
-        raise SplitError("random splits have no folds")
+    if config.kind in ("random", "all"):
+        raise SplitError(f"{config.kind} splits have no folds")
     i = np.arange(n)
     if config.kind == "blocks":
         return (i * config.n_folds // n).astype(np.int64)
@@ -92,6 +94,10 @@ def _stretches(mask: np.ndarray) -> list[tuple[int, int]]:
 def make_split(spans: np.ndarray, config: SplitConfig) -> Split:
     """Split samples whose record spans are `spans` (S, 2) in time order; raises SplitError."""
     n = len(spans)
+    if config.kind == "all":
+        if n < 1:
+            raise SplitError("no samples to train on")
+        return Split(config, np.arange(n, dtype=np.int64), np.empty(0, dtype=np.int64), 0)
     if config.kind == "random":
         n_val = round(n * config.val_fraction)
         if n_val < 1 or n_val >= n:

@@ -70,15 +70,19 @@ class TrainResult:
     model: nn.Module
     epochs: list[int] = field(default_factory=list)
     train_loss: list[float] = field(default_factory=list)
-    val_loss: list[float] = field(default_factory=list)
+    val_loss: list[float | None] = field(default_factory=list)  # None: trained without validation
     best_epoch: int = 0
-    best_val_loss: float = math.inf
+    best_val_loss: float = math.inf  # stays inf without validation
     stopped_early: bool = False
     samples_per_s: float = 0.0  # median over epochs, training steps only
     precision: str = "fp32"
     device: str = "cpu"
 
-    def curves(self) -> dict[str, list[float] | list[int]]:
+    @property
+    def validated(self) -> bool:
+        return any(v is not None for v in self.val_loss)
+
+    def curves(self) -> dict[str, list[float | None] | list[float] | list[int]]:
         return {"epoch": self.epochs, "train_loss": self.train_loss, "val_loss": self.val_loss}
 
 
@@ -127,7 +131,10 @@ def train(
     on_epoch: EpochCallback | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Fit `model` on train_idx, early-stopping on val_idx; returns the result with best weights restored."""
+    """Fit `model` on train_idx, early-stopping on val_idx; returns the result with best weights restored.
+
+    With an empty val_idx (split ``all``) it trains exactly max_epochs epochs and keeps the last weights.
+    """
     from tqdm import tqdm
 
     if config.threads:
@@ -141,6 +148,7 @@ def train(
     best_state = copy.deepcopy(model.state_dict())
     rates: list[float] = []
     since_best = 0
+    validate = len(val_idx) > 0
     started = time.perf_counter()
     train_t = torch.from_numpy(train_idx)
     for epoch in range(1, config.max_epochs + 1):
@@ -167,13 +175,18 @@ def train(
             seen += len(y)
             bar.set_postfix(train_loss=f"{total / seen:.4f}", val_loss=f"{result.best_val_loss:.4f}")
         rates.append(seen / (time.perf_counter() - t0))
-        val_loss, val_mae = evaluate_loss(
-            model, ds, val_idx, batch_size=256, device=device, precision=precision
-        )
         result.epochs.append(epoch)
         result.train_loss.append(total / seen)
+        val_loss: float | None = None
+        val_mae: float | None = None
+        if validate:
+            val_loss, val_mae = evaluate_loss(
+                model, ds, val_idx, batch_size=256, device=device, precision=precision
+            )
         result.val_loss.append(val_loss)
-        if val_loss < result.best_val_loss:
+        if val_loss is None:
+            result.best_epoch = epoch  # no validation: the last epoch is the model
+        elif val_loss < result.best_val_loss:
             result.best_val_loss, result.best_epoch, since_best = val_loss, epoch, 0
             best_state = copy.deepcopy(model.state_dict())
         else:
@@ -187,23 +200,24 @@ def train(
                     "train_loss": total / seen,
                     "val_loss": val_loss,
                     "val_mae": val_mae,
-                    "best_val_loss": result.best_val_loss,
+                    "best_val_loss": result.best_val_loss if validate else None,
                     "best_epoch": result.best_epoch,
                     "samples_per_s": rates[-1],
                     "elapsed_s": elapsed,
                     "eta_s": elapsed / epoch * (config.max_epochs - epoch),
-                    "eta_if_no_improvement_s": elapsed / epoch * (config.patience - since_best),
+                    "eta_if_no_improvement_s": (
+                        elapsed / epoch * (config.patience - since_best) if validate else None
+                    ),
                 }
             )
         if progress:
-            tqdm.write(
-                f"epoch {epoch}: train_loss {total / seen:.5f}  val_loss {val_loss:.5f}  "
-                f"{rates[-1]:.0f} samples/s"
-            )
+            val_text = f"val_loss {val_loss:.5f}" if val_loss is not None else "no validation"
+            tqdm.write(f"epoch {epoch}: train_loss {total / seen:.5f}  {val_text}  {rates[-1]:.0f} samples/s")
         if since_best >= config.patience:
             result.stopped_early = True
             break
-    model.load_state_dict(best_state)
+    if validate:
+        model.load_state_dict(best_state)
     model.eval()
     result.samples_per_s = float(np.median(rates))
     return result

@@ -100,6 +100,14 @@ def test_cross_validated_multi_frame_groups_evaluate_and_ood(
         "novel",
     ]
     assert (tmp_path / "eval" / "offpolicy.md").is_file() and (tmp_path / "eval" / "offpolicy.png").is_file()
+    # synthetic faster novel data: every other frame of the same recording
+    args = parser.parse_args(
+        ["evaluate", groups[0], f"--data=fast={FIXTURE_TUB}", "--novel-skip", "2", "--json"]
+    )
+    assert args.func(args) == 0
+    skipped = json.loads(capsys.readouterr().out)["rows"][1]
+    assert skipped["validation data speed"] == "fast" and skipped["novel_skip"] == 2
+    assert 0 < skipped["samples"] < table["rows"][1]["samples"] * 0.6
     args = parser.parse_args(["ood", *groups, *data, "--out", str(tmp_path / "ood"), "--json"])
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
@@ -108,3 +116,14 @@ def test_cross_validated_multi_frame_groups_evaluate_and_ood(
     assert (tmp_path / "ood" / "ood_distances.png").is_file() and (
         tmp_path / "ood" / "ood_auroc.csv"
     ).is_file()
+
+
+def test_novel_skip_keeps_every_nth_frame_of_the_novel_data() -> None:
+    from trainer.datasets import DatasetConfig
+    from trainer.errors import EvaluationError
+    from trainer.evaluation import novel_config
+
+    assert novel_config(DatasetConfig(frames=3, skip=1), 2).skip == 2
+    assert novel_config(DatasetConfig(skip=2, crop_top=60), 2) == DatasetConfig(skip=4, crop_top=60)
+    with pytest.raises(EvaluationError, match="novel_skip"):
+        novel_config(DatasetConfig(), 0)
