@@ -101,18 +101,57 @@ def _stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None
         proc.wait(timeout_s)
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+def _up_server_class() -> Any:
+    """uvicorn.Server whose first Ctrl-C/SIGTERM stops the car process before the server itself."""
+    import uvicorn
+
+    class UpServer(uvicorn.Server):
+        def __init__(self, config: Any, car_command: list[str]) -> None:
+            super().__init__(config)
+            self.car_command = car_command
+            self.car: subprocess.Popen[bytes] | None = None
+            self._car_lock = threading.Lock()
+            self._stopping = False
+
+        def start_car_when_ready(self) -> None:
+            """Started in a thread: once the server listens, run the car as its own process."""
+            deadline = time.monotonic() + 60
+            while not self.started and not self.should_exit and time.monotonic() < deadline:
+                time.sleep(0.05)
+            with self._car_lock:
+                if not self.started or self.should_exit or self._stopping:
+                    return
+                # Its own session: the terminal's Ctrl-C reaches only the server, which stops the car first.
+                self.car = subprocess.Popen(self.car_command, start_new_session=True)
+                print(
+                    f"drivelab up: simulated car {UP_CAR_ID} (pid {self.car.pid}); Ctrl-C stops both",
+                    flush=True,
+                )
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            with self._car_lock:
+                first = not self._stopping
+                self._stopping = True
+                car = self.car
+            if first and car is not None and car.poll() is None:
+                print("drivelab up: stopping the car, then the server", flush=True)
+                threading.Thread(target=self._stop_car_then_server, args=(car,), daemon=True).start()
+            else:
+                super().handle_exit(sig, frame)
+
+        def _stop_car_then_server(self, car: subprocess.Popen[bytes]) -> None:
+            _stop_process(car)  # its last frames are still acknowledged by the running server
+            self.should_exit = True
+
+    return UpServer
 
 
 def run_up(args: argparse.Namespace) -> int:
     """Handler of `drivelab up`: the server here, one simulated car as its own `drivelab car` process.
 
-    The server runs in a thread so that Ctrl-C (or SIGTERM) lands here: the car stops first (its last
-    frames still get acknowledged), then the server.
+    The first Ctrl-C (or SIGTERM) stops the car first, so its last frames still get acknowledged, then
+    the server; a second one stops the server at once.
     """
-    import uvicorn
-
     from server.app import UnsafeExposureError
     from server.runner import uvicorn_config
 
@@ -122,38 +161,19 @@ def run_up(args: argparse.Namespace) -> int:
     except UnsafeExposureError as exc:
         print(f"drivelab up: {exc}", file=sys.stderr)
         return 2
-    car_token = tokens.car_token(UP_CAR_ID)
-    server = uvicorn.Server(uvicorn_config(settings))
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    car: subprocess.Popen[bytes] | None = None
+    car_command = _car_command(args, f"http://127.0.0.1:{settings.port}", tokens.car_token(UP_CAR_ID))
+    server = _up_server_class()(uvicorn_config(settings), car_command)
+    starter = threading.Thread(target=server.start_car_when_ready, name="start-car", daemon=True)
+    starter.start()
     try:
-        thread.start()
-        deadline = time.monotonic() + 60
-        while not server.started:
-            if not thread.is_alive() or time.monotonic() > deadline:
-                print("drivelab up: the server did not start (is the port in use?)", file=sys.stderr)
-                return 1
-            time.sleep(0.05)
-        cmd = _car_command(args, f"http://127.0.0.1:{settings.port}", car_token)
-        # Its own session: the terminal's Ctrl-C reaches only us, and we stop the car in order.
-        car = subprocess.Popen(cmd, start_new_session=True)
-        print(f"drivelab up: simulated car {UP_CAR_ID} (pid {car.pid}); Ctrl-C stops both", flush=True)
-        while thread.is_alive():
-            thread.join(0.5)
-            if car.poll() is not None:
-                print(f"drivelab up: the car process exited with {car.returncode}", file=sys.stderr)
-                return 1
-        return 1  # the server stopped on its own
-    except KeyboardInterrupt:
-        print("drivelab up: stopping the car, then the server", flush=True)
-        return 0
+        with contextlib.suppress(KeyboardInterrupt):  # uvicorn re-raises a second Ctrl-C after shutdown
+            server.run()
     finally:
-        if car is not None:
-            _stop_process(car)
         server.should_exit = True
-        thread.join(10)
-        signal.signal(signal.SIGTERM, previous)
+        starter.join(5)
+        if server.car is not None:
+            _stop_process(server.car)
+    return 0 if server.started else 1
 
 
 def add_commands(sub: Any) -> None:
