@@ -18,6 +18,7 @@ import gc
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -269,6 +270,7 @@ def main() -> int:
                 break
     finally:
         server.stop()
+        shutil.rmtree(tmp, ignore_errors=True)  # sessions of every level: hundreds of MB
     ok = [r for r in rows if passes(r)]
     best = max(ok, key=lambda r: r["cars"]) if ok else None
     result = {
