@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: up server car test lint typecheck unit bench-quick clean chromium
+.PHONY: up test lint typecheck pytest bench-quick clean chromium
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -31,18 +31,20 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium' (browser tests need it)"; exit 1; fi; }
 
+PY_DIRS := drivelab car_agent server trainer tests benchmarks
+
 lint: $(VENV)/.installed
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
+	$(BIN)/ruff check $(PY_DIRS)
+	$(BIN)/ruff format --check $(PY_DIRS)
 
 typecheck: $(VENV)/.installed
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects nothing: that must fail, so it is not mapped to success.
-unit: $(VENV)/.installed chromium
+pytest: $(VENV)/.installed chromium
 	$(BIN)/python -m pytest -q
 
-test: lint typecheck unit
+test: lint typecheck pytest
 
 bench-quick: $(VENV)/.installed
 	for b in benchmarks/*.py; do $(BIN)/python $$b --quick || exit 1; done
