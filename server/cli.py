@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -83,11 +84,17 @@ def run_server(args: argparse.Namespace) -> int:
     return 0
 
 
-def _car_command(args: argparse.Namespace, url: str, token: str) -> list[str]:
+def _car_command(args: argparse.Namespace, url: str) -> list[str]:
+    """The car process's argv; its token goes in the environment (car_env), so `ps` never shows it."""
     return [
         sys.executable, "-m", "drivelab.cli", "car",
-        "--server", url, "--token", token, "--backend", "sim", "--car-id", UP_CAR_ID,
+        "--server", url, "--backend", "sim", "--car-id", UP_CAR_ID,
     ]  # fmt: skip
+
+
+def _car_env(token: str) -> dict[str, str]:
+    """This process's environment plus DRIVELAB_CAR_TOKEN (read by `drivelab car` when --token is absent)."""
+    return {**os.environ, "DRIVELAB_CAR_TOKEN": token}
 
 
 def _stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
@@ -106,9 +113,10 @@ def _up_server_class() -> Any:
     import uvicorn
 
     class UpServer(uvicorn.Server):
-        def __init__(self, config: Any, car_command: list[str]) -> None:
+        def __init__(self, config: Any, car_command: list[str], car_env: dict[str, str]) -> None:
             super().__init__(config)
             self.car_command = car_command
+            self.car_env = car_env
             self.car: subprocess.Popen[bytes] | None = None
             self._car_lock = threading.Lock()
             self._stopping = False
@@ -122,7 +130,7 @@ def _up_server_class() -> Any:
                 if not self.started or self.should_exit or self._stopping:
                     return
                 # Its own session: the terminal's Ctrl-C reaches only the server, which stops the car first.
-                self.car = subprocess.Popen(self.car_command, start_new_session=True)
+                self.car = subprocess.Popen(self.car_command, env=self.car_env, start_new_session=True)
                 print(
                     f"drivelab up: simulated car {UP_CAR_ID} (pid {self.car.pid}); Ctrl-C stops both",
                     flush=True,
@@ -161,8 +169,9 @@ def run_up(args: argparse.Namespace) -> int:
     except UnsafeExposureError as exc:
         print(f"drivelab up: {exc}", file=sys.stderr)
         return 2
-    car_command = _car_command(args, f"http://127.0.0.1:{settings.port}", tokens.car_token(UP_CAR_ID))
-    server = _up_server_class()(uvicorn_config(settings), car_command)
+    car_command = _car_command(args, f"http://127.0.0.1:{settings.port}")
+    car_env = _car_env(tokens.car_token(UP_CAR_ID))
+    server = _up_server_class()(uvicorn_config(settings), car_command, car_env)
     starter = threading.Thread(target=server.start_car_when_ready, name="start-car", daemon=True)
     starter.start()
     try:

@@ -36,6 +36,7 @@ class CarPublic(BaseModel):
     artificial_delay_ms: float | None
     armed: bool | None
     estopped: bool | None
+    stop_reason: str | None  # why the car is stopped, as it reports it ("estop", "watchdog", ...)
     recording: RecordingPublic | None
     last_seq: int | None
     fps: float
@@ -58,6 +59,7 @@ def car_public(hub: CarHub, link: CarLink) -> CarPublic:
         artificial_delay_ms=st.artificial_delay_ms if st else None,
         armed=st.armed if st else None,
         estopped=st.estopped if st else None,
+        stop_reason=st.stop_reason if st else None,
         recording=RecordingPublic(session_id=active.session_id, frames=active.frames) if active else None,
         last_seq=link.last_seq,
         fps=round(link.fps, 2),

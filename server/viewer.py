@@ -4,6 +4,7 @@ driving and e-stop in. A slow viewer skips frames; a car is never blocked by a v
 Server -> browser: text `cars` and `telemetry` JSON; binary frames = 4-byte big-endian header length +
 JSON header {"type": "frame", "car_id", "seq", ...telemetry} + JPEG bytes.
 Browser -> server: {"type": "drive", "car_id", "steering", "throttle"} and {"type": "estop", "car_id"}.
+A refused browser message is answered with text {"type": "error", "detail"} (the socket stays open).
 """
 
 from __future__ import annotations
@@ -26,10 +27,11 @@ from server.live import LiveFrame
 log = logging.getLogger(__name__)
 
 # The one list of viewer message types; web/js mirrors it and a test fails if the two drift.
-VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame")
+VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame", "error")
 VIEWER_CLIENT_TYPES: tuple[str, ...] = ("drive", "estop")
 VIEWER_MESSAGE_TYPES: tuple[str, ...] = VIEWER_SERVER_TYPES + VIEWER_CLIENT_TYPES
 MAX_VIEWER_MESSAGE = 4096
+MAX_PENDING_ERRORS = 8
 
 
 class ViewerMessageError(ValueError):
@@ -43,6 +45,7 @@ class Viewer:
         self.ws = ws
         self._frames: dict[str, LiveFrame] = {}
         self._cars: str | None = None
+        self._errors: list[str] = []
         self._wake = asyncio.Event()
         self._telemetry_period = 1.0 / telemetry_hz
         self._telemetry_sent: dict[str, float] = {}
@@ -59,6 +62,12 @@ class Viewer:
         self._cars = message
         self._wake.set()
 
+    def offer_error(self, detail: str) -> None:
+        """Tell the browser why its message was refused (the last few only: a buggy page may flood)."""
+        if len(self._errors) < MAX_PENDING_ERRORS:
+            self._errors.append(json.dumps({"type": "error", "detail": detail}))
+            self._wake.set()
+
     async def run_sender(self) -> None:
         while True:
             await self._wake.wait()
@@ -66,6 +75,8 @@ class Viewer:
             if self._cars is not None:
                 msg, self._cars = self._cars, None
                 await self.ws.send_text(msg)
+            while self._errors:
+                await self.ws.send_text(self._errors.pop(0))
             while self._frames:
                 car_id = next(iter(self._frames))
                 frame = self._frames.pop(car_id)
@@ -124,6 +135,7 @@ async def viewer_endpoint(ws: WebSocket) -> None:
                 msg = parse_viewer_message(text)
             except ViewerMessageError as exc:
                 log.warning("viewer message refused: %s", exc)
+                viewer.offer_error(str(exc))
                 continue  # a dashboard bug must not cut the operator off the e-stop
             if msg["type"] == "drive":
                 hub.drive(msg["car_id"], float(msg["steering"]), float(msg["throttle"]))

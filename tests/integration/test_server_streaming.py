@@ -83,7 +83,8 @@ def test_commands_round_trip_with_acks(live_server: LiveServer) -> None:
             assert car_view["mode"] == "teacher" and car_view["throttle"] == 0.45 and car_view["connected"]
             r = await client.post("/api/cars/car-b/estop")
             assert r.json()["status"] == "acked"
-            assert (await client.get("/api/cars/car-b")).json()["estopped"] is True
+            estopped = (await client.get("/api/cars/car-b")).json()
+            assert estopped["estopped"] is True and estopped["stop_reason"] == "estop"
             # invalid bodies are refused before reaching the car
             r = await client.post("/api/cars/car-b/commands", json={"kind": "set_throttle", "throttle": 3})
             assert r.status_code == 422
@@ -163,6 +164,15 @@ def test_a_stalled_viewer_skips_frames_and_never_blocks_the_car(live_server: Liv
 
 
 def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -> None:
+    async def errors(viewer: object, n: int) -> list[str]:
+        details: list[str] = []
+        async with asyncio.timeout(5):
+            while len(details) < n:
+                msg = await viewer.recv()  # type: ignore[attr-defined]
+                if isinstance(msg, str) and json.loads(msg)["type"] == "error":
+                    details.append(json.loads(msg)["detail"])
+        return details
+
     async def run() -> None:
         async with (
             WireCar(live_server.car_url("car-j"), "car-j") as car,
@@ -171,6 +181,8 @@ def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -
             await viewer.send(b"\x00\x01binary")
             await viewer.send("not json")
             await viewer.send(json.dumps({"type": "teleport", "car_id": "car-j"}))
+            details = await errors(viewer, 3)
+            assert "binary" in details[0] and "not JSON" in details[1] and "teleport" in details[2]
             await viewer.send(json.dumps({"type": "estop", "car_id": "car-j"}))
             await car.wait_command("estop")
 

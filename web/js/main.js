@@ -26,6 +26,7 @@ class Dashboard {
       onCars: (cars) => this.updateCars(cars),
       onTelemetry: (msg) => this.cards.get(msg.car_id)?.telemetry(msg),
       onFrame: (header, jpeg) => this.cards.get(header.car_id)?.frame(header, jpeg),
+      onServerError: (detail) => this.notices.error(`server refused a dashboard message: ${detail}`),
       onProtocolError: (err) => this.notices.error(`viewer: ${err.message}`),
       onUnauthorised: () => this.askForToken("The server refused the token."),
       onHandshakeFailed: () => this.checkTokenAfterFailedHandshake(),

@@ -6,6 +6,7 @@ export const VIEWER_MESSAGE_TYPES = Object.freeze({
   CARS: "cars",
   TELEMETRY: "telemetry",
   FRAME: "frame",
+  ERROR: "error",
   DRIVE: "drive",
   ESTOP: "estop",
 });

@@ -17,7 +17,8 @@ export function viewerUrl(location, token) {
 
 /**
  * handlers: onState(state, detail) with state in connecting|open|closed|auth-failed,
- * onCars(cars), onTelemetry(msg), onFrame(header, jpeg), onProtocolError(error), onUnauthorised(code).
+ * onCars(cars), onTelemetry(msg), onFrame(header, jpeg), onServerError(detail) (the server refused one of
+ * our messages), onProtocolError(error), onUnauthorised(code).
  */
 export class ViewerConnection {
   constructor(getToken, handlers, { location = window.location } = {}) {
@@ -127,6 +128,9 @@ export class ViewerConnection {
           break;
         case VIEWER_MESSAGE_TYPES.TELEMETRY:
           this.handlers.onTelemetry(msg);
+          break;
+        case VIEWER_MESSAGE_TYPES.ERROR:
+          this.handlers.onServerError?.(String(msg.detail ?? "message refused"));
           break;
         default:
           if (!this.unknownTypes.has(msg.type)) {

@@ -18,7 +18,7 @@ from server.viewer import VIEWER_MESSAGE_TYPES, ViewerMessageError, parse_viewer
 
 
 def test_viewer_messages_are_validated() -> None:
-    assert set(VIEWER_MESSAGE_TYPES) == {"cars", "telemetry", "frame", "drive", "estop"}
+    assert set(VIEWER_MESSAGE_TYPES) == {"cars", "telemetry", "frame", "error", "drive", "estop"}
     ok = parse_viewer_message(json.dumps({"type": "drive", "car_id": "c", "steering": 0.5, "throttle": -1}))
     assert ok["steering"] == 0.5
     assert parse_viewer_message('{"type": "estop", "car_id": "c"}')["type"] == "estop"
@@ -45,9 +45,11 @@ def test_cli_registers_server_and_up_with_overrides(tmp_path: Path) -> None:
     assert s.port == 9001 and s.data_dir == tmp_path and s.host == "127.0.0.1"
     up = parser.parse_args(["up"])
     assert up.func is cli.run_up and (up.host, up.port) == ("127.0.0.1", 8000)
-    cmd = cli._car_command(up, "http://127.0.0.1:8000", "tok")
-    assert cmd[2:] == ["drivelab.cli", "car", "--server", "http://127.0.0.1:8000", "--token", "tok",
+    cmd = cli._car_command(up, "http://127.0.0.1:8000")
+    assert cmd[2:] == ["drivelab.cli", "car", "--server", "http://127.0.0.1:8000",
                        "--backend", "sim", "--car-id", cli.UP_CAR_ID]  # fmt: skip
+    assert "--token" not in cmd  # `ps` shows argv: the token travels in the environment
+    assert cli._car_env("tok")["DRIVELAB_CAR_TOKEN"] == "tok"
 
 
 def _hello(car_id: str, boot: str) -> wire.Hello:
