@@ -1,3 +1,3 @@
-"""drivelab car agent: runs on the car (or as the simulated car). Light: numpy, opencv, pydantic, websockets, onnxruntime."""
+"""drivelab car agent: runs on the car or as the simulated car; needs no torch, fastapi or rerun."""
 
 __version__ = "0.1.0"
