@@ -43,11 +43,10 @@ class Resettable(Protocol):
 
 
 @runtime_checkable
-class SpeedPlanned(Protocol):
-    """A teacher that drives to a target speed: `plan` is a dataclass with `speed` (m/s) and `profile`."""
+class SpeedSettable(Protocol):
+    """A teacher whose target speed (or speed cap) the operator may change live (the simulator's)."""
 
-    plan: Any
-    fixed_throttle: float | None
+    def set_target_speed(self, speed_m_s: float) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -248,28 +247,16 @@ class CarAgent:
         self.link.send(wire.Event(kind="reset", source="operator", time=self.clock.now()))
 
     def set_teacher_speed(self, speed_m_s: float) -> None:
-        """Make the teacher drive to a constant target speed (m/s); ModePilotError if it cannot."""
+        """Set the teacher's target speed (m/s), or its cap on a curvature profile; refused if it cannot."""
         teacher = self.pilot.teacher
         if teacher is None:
             raise ModePilotError("teacher_speed_m_s needs the simulator's teacher; this car has none")
-        plan: Any = getattr(teacher, "plan", None)
-        is_plan = dataclasses.is_dataclass(plan) and not isinstance(plan, type) and hasattr(plan, "speed")
-        if not isinstance(teacher, SpeedPlanned) or not is_plan:
+        if not isinstance(teacher, SpeedSettable):
             raise ModePilotError(f"teacher {teacher.name!r} has no target speed to set")
-        if getattr(plan, "profile", False):
-            # the curvature profile is planned once from the track when the teacher is built
-            raise ModePilotError(
-                f"the teacher follows a curvature speed profile (cap {plan.speed} m/s) fixed at start; "
-                "start the car with a constant --speed to set its speed live"
-            )
-        teacher.plan = dataclasses.replace(plan, speed=float(speed_m_s))  # the plan checks its range
-        teacher.fixed_throttle = None  # a target speed replaces a constant teacher throttle
+        teacher.set_target_speed(speed_m_s)  # all or nothing; a ValueError when out of range
 
     def _set_options(self, cmd: wire.SetPilotOptions) -> None:
-        if cmd.teacher_speed_m_s is not None:
-            self.set_teacher_speed(cmd.teacher_speed_m_s)
-        if cmd.shadow is not None:
-            self.pilot.set_shadow(cmd.shadow)
+        """Apply set_pilot_options all or nothing: every field is checked before any is applied."""
         changes: dict[str, Any] = {}
         if cmd.pipelined is not None:
             changes["pipelined"] = cmd.pipelined
@@ -277,8 +264,17 @@ class CarAgent:
             changes["compute"] = cmd.compute
         if cmd.nominal_compute_ms is not None:
             changes["nominal_compute_s"] = cmd.nominal_compute_ms / 1e3
-        if changes:
-            self.loop.delay = dataclasses.replace(self.loop.delay, **changes)
+        delay = dataclasses.replace(self.loop.delay, **changes) if changes else None  # checks the values
+        if cmd.shadow is not None:
+            self.pilot.check_shadow(cmd.shadow)
+        if cmd.teacher_speed_m_s is not None:
+            # the last check and the first change: it refuses before changing anything, and what follows
+            # was checked above (commands run one at a time on the link thread)
+            self.set_teacher_speed(cmd.teacher_speed_m_s)
+        if cmd.shadow is not None:
+            self.pilot.set_shadow(cmd.shadow)
+        if delay is not None:
+            self.loop.delay = delay
             self._tell_teacher_latency()
 
     def _tell_teacher_latency(self) -> None:

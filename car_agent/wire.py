@@ -232,7 +232,7 @@ class SetDelay(_Msg):
 
 
 class SetPilotOptions(_Msg):
-    """Options of the drive loop and pilot; a field left None keeps its current value."""
+    """Options of the drive loop and pilot, applied all or nothing; a field left None keeps its value."""
 
     kind: Literal["set_pilot_options"] = "set_pilot_options"
     shadow: bool | None = (
@@ -241,7 +241,7 @@ class SetPilotOptions(_Msg):
     pipelined: bool | None = None
     compute: Literal["measured", "nominal"] | None = None
     nominal_compute_ms: Annotated[float, Field(ge=0.0, le=5000.0)] | None = None
-    # the simulator teacher's constant target speed (m/s) in teacher mode and for its labels
+    # the simulator teacher's target speed (m/s), or its curvature profile's cap, in teacher mode and labels
     teacher_speed_m_s: Annotated[float, Field(ge=0.05, le=6.0)] | None = None
 
 

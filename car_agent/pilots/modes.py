@@ -79,9 +79,14 @@ class ModePilot:
             self.model.reset()  # frame history from another mode is not this pilot's past
         self.mode = mode  # type: ignore[assignment]
 
-    def set_shadow(self, on: bool) -> None:
+    def check_shadow(self, on: bool) -> None:
+        """ModePilotError if shadow mode cannot be switched `on` now; changes nothing."""
         if on and self.model is None:
             raise ModePilotError("shadow mode needs a model; load one first")
+
+    def set_shadow(self, on: bool) -> None:
+        """Run the model alongside the user (or stop doing so); refused without a model."""
+        self.check_shadow(on)
         self.shadow = on
 
     def swap_model(self, model: OnnxPilot) -> None:

@@ -24,7 +24,7 @@ from car_agent.sim.world import Simulator
 
 @dataclass(frozen=True)
 class SpeedPlan:
-    """Target speed: constant `speed` (m/s), or a curvature profile capped at `cap` when `profile` is True."""
+    """Target speed: a constant `speed` (m/s), or a curvature profile capped at `speed` if `profile`."""
 
     speed: float
     profile: bool = False
@@ -71,7 +71,6 @@ class Teacher:
         name: str = "teacher",
     ) -> None:
         self.sim = sim
-        self.plan = parse_speed(plan) if isinstance(plan, str) else plan
         self.predictive = predictive
         self.latency_s = latency_s  # expected capture -> apply time (compute + artificial delay)
         self.lookahead, self.lookahead_gain = lookahead, lookahead_gain
@@ -85,10 +84,30 @@ class Teacher:
         # (expected apply time, command) of the commands it sent: only the predictive option needs them
         self._sent: deque[tuple[float, Command]] = deque(maxlen=512)
         self._integral = 0.0
-        self._profile = self._speed_profile() if self.plan.profile else None
+        self.plan = parse_speed(plan) if isinstance(plan, str) else plan  # plans the profile too
 
-    def _speed_profile(self) -> np.ndarray:
-        track, plan = self.sim.track, self.plan
+    @property
+    def plan(self) -> SpeedPlan:
+        """The speed plan it drives to; setting one re-plans the curvature profile (a few ms)."""
+        return self._plan
+
+    @plan.setter
+    def plan(self, plan: SpeedPlan) -> None:
+        profile = self._speed_profile(plan) if plan.profile else None
+        # set from the link thread while the drive loop reads: in profile mode it reads `_profile` alone
+        self._profile = profile
+        self._plan = plan
+
+    def set_target_speed(self, speed_m_s: float) -> None:
+        """Drive to `speed_m_s` from the next decision: the constant target, or the profile's new cap.
+
+        Replaces a constant `fixed_throttle`. SimConfigError (nothing changed) when out of [0.05, 6] m/s.
+        """
+        self.plan = replace(self.plan, speed=float(speed_m_s))  # the plan checks its range first
+        self.fixed_throttle = None
+
+    def _speed_profile(self, plan: SpeedPlan) -> np.ndarray:
+        track = self.sim.track
         k = np.abs(track.curvature)
         v = np.minimum(plan.speed, np.sqrt(plan.lat_accel / np.maximum(k, 1e-6)))
         ds = track.step

@@ -115,8 +115,9 @@ def test_teacher_speed_is_validated_and_refused_where_it_cannot_apply() -> None:
     link = LinkConfig(server="http://127.0.0.1:9", token="t")
     expert = make_sim(speed="expert")
     agent = CarAgent(AgentConfig(car_id="x", backend="sim"), expert.backend, link, teacher=expert.teacher)
-    with pytest.raises(ModePilotError, match="curvature speed profile"):
-        agent.set_teacher_speed(1.0)
+    agent.set_teacher_speed(1.6)  # the curvature profile is re-planned under the new cap
+    assert expert.teacher.plan.profile and expert.teacher.plan.speed == 1.6
+    assert expert.teacher.target_speed(0.0, 0.0) <= 1.6
     no_teacher = CarAgent(AgentConfig(car_id="y", backend="fake"), FakeBackend(), link)
     with pytest.raises(ModePilotError, match="has none"):
         no_teacher.set_teacher_speed(1.0)
@@ -125,3 +126,22 @@ def test_teacher_speed_is_validated_and_refused_where_it_cannot_apply() -> None:
     agent = CarAgent(AgentConfig(car_id="z", backend="sim"), fixed.backend, link, teacher=fixed.teacher)
     agent.set_teacher_speed(0.9)
     assert fixed.teacher.plan.speed == 0.9 and fixed.teacher.fixed_throttle is None
+
+
+def test_pilot_options_are_applied_all_or_nothing() -> None:
+    link = LinkConfig(server="http://127.0.0.1:9", token="t")
+    car = make_sim(speed="fast")
+    agent = CarAgent(AgentConfig(car_id="a", backend="sim"), car.backend, link, teacher=car.teacher)
+    before_plan, before_delay = car.teacher.plan, agent.delay
+    # shadow needs a model and this car has none: the valid speed and delay fields must not apply either
+    refused = wire.SetPilotOptions(teacher_speed_m_s=0.5, pipelined=True, compute="nominal", shadow=True)
+    with pytest.raises(ModePilotError, match="shadow mode needs a model"):
+        agent.execute(refused)
+    assert car.teacher.plan == before_plan and agent.delay == before_delay and not agent.pilot.shadow
+    no_teacher = CarAgent(AgentConfig(car_id="b", backend="fake"), FakeBackend(), link)
+    with pytest.raises(ModePilotError, match="has none"):
+        no_teacher.execute(wire.SetPilotOptions(teacher_speed_m_s=0.5, pipelined=True))
+    assert no_teacher.delay == before_delay
+    agent.execute(wire.SetPilotOptions(teacher_speed_m_s=0.5, pipelined=True, nominal_compute_ms=40.0))
+    assert car.teacher.plan.speed == 0.5 and agent.delay.pipelined
+    assert agent.delay.nominal_compute_s == pytest.approx(0.040)

@@ -98,3 +98,32 @@ def test_task_shift_the_same_place_needs_earlier_and_steeper_steering_when_fast(
     assert approach[0] < approach[1] < approach[2] and approach[2] > approach[0] + 0.08
     # In the turn: steeper at speed (understeer and slip).
     assert mean_in(expert, 2.2, 2.6) > mean_in(slow, 2.2, 2.6) + 0.05
+
+
+def test_a_new_speed_cap_replans_the_curvature_profile_live() -> None:
+    import dataclasses
+    import time
+
+    from car_agent.sim import Simulator, Teacher
+
+    sim = Simulator(NO_EFFECTS)
+    teacher = Teacher(sim, "expert", fixed_throttle=0.3)
+    along = np.arange(0.0, sim.track.length, 0.05)
+
+    def profile(t: Teacher) -> list[float]:
+        return [t.target_speed(float(s), 0.0) for s in along]
+
+    before = profile(teacher)
+    with pytest.raises(SimConfigError, match="within"):
+        teacher.set_target_speed(9.0)
+    assert profile(teacher) == before and teacher.fixed_throttle == 0.3  # refused: nothing changed
+    start = time.perf_counter()
+    teacher.set_target_speed(2.0)
+    elapsed = time.perf_counter() - start
+    assert elapsed < 0.1  # cheap enough for an operator's command (a few ms here)
+    assert teacher.plan == dataclasses.replace(REGIMES["expert"], speed=2.0)
+    assert teacher.fixed_throttle is None
+    after = profile(teacher)
+    assert profile(Teacher(Simulator(NO_EFFECTS), teacher.plan)) == after  # as if started with that cap
+    assert max(before) == pytest.approx(2.2) and max(after) == pytest.approx(2.0)  # the straights
+    assert min(before) < 1.95 and min(after) == pytest.approx(min(before))  # the tightest corner
