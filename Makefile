@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: up test lint typecheck pytest bench-quick clean chromium
+.PHONY: up test lint typecheck pytest bench-quick clean chromium postgres
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,12 @@ chromium:
 
 PY_DIRS := drivelab car_agent server trainer tests benchmarks
 
+# The PostgreSQL test runs a throwaway cluster; Debian's server package provides initdb and pg_ctl.
+postgres:
+	@command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null; \
+	  else echo "PostgreSQL missing: run 'sudo apt-get install -y postgresql' (one integration test needs it)"; exit 1; fi; }
+
 lint: $(VENV)/.installed
 	$(BIN)/ruff check $(PY_DIRS)
 	$(BIN)/ruff format --check $(PY_DIRS)
@@ -41,7 +47,7 @@ typecheck: $(VENV)/.installed
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects nothing: that must fail, so it is not mapped to success.
-pytest: $(VENV)/.installed chromium
+pytest: $(VENV)/.installed chromium postgres
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
