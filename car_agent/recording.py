@@ -24,6 +24,7 @@ Errors::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -433,7 +434,10 @@ class SessionWriter:
         return index
 
     def sync(self) -> int:
-        """Write everything appended so far and fdatasync it; returns `durable` (frames 0..n-1 are safe)."""
+        """Write everything appended so far and fdatasync it; returns `durable` (frames 0..n-1 are safe).
+
+        An OSError (disk full) leaves the file ending on a whole record and the batch buffered for a retry.
+        """
         with self._io_lock:
             if self._closed:
                 raise WriterClosedError(f"writer for {self.path} is closed")
@@ -441,12 +445,23 @@ class SessionWriter:
                 buf, n = self._buf, self._buf_count
                 self._buf, self._buf_count = [], 0
             if buf:
-                data = memoryview(b"".join(buf))
-                while data:
-                    written = os.write(self._fd, data)
-                    data = data[written:]
-                self._file_size += sum(len(b) for b in buf)
-                _fdatasync(self._fd)
+                batch = b"".join(buf)
+                try:
+                    data = memoryview(batch)
+                    while data:
+                        written = os.write(self._fd, data)
+                        data = data[written:]
+                    _fdatasync(self._fd)
+                except OSError:
+                    # (disk full, I/O error) cut a partly written batch off, so the file still ends on a
+                    # whole record and later records stay readable, and keep the batch for the next sync
+                    with contextlib.suppress(OSError):
+                        os.ftruncate(self._fd, self._file_size)
+                    with self._buf_lock:
+                        self._buf[:0] = buf
+                        self._buf_count += n
+                    raise
+                self._file_size += len(batch)
                 self._durable += n
                 if self._file_size >= self.file_bytes:
                     self._roll()
@@ -455,9 +470,7 @@ class SessionWriter:
     def _roll(self) -> None:
         os.close(self._fd)
         self._file_no += 1
-        self._fd = os.open(
-            self.path / _data_name(self._file_no), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644
-        )
+        self._fd = _open_append(self.path / _data_name(self._file_no))
         self._file_size = 0
         _fsync_dir(self.path)
 
