@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 from collections.abc import AsyncIterator
@@ -10,11 +11,12 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from server.api.routes import cars, health, sessions
+from server.api.routes import cars, health, jobs, sessions
 from server.auth import TokenStore, is_weak
 from server.car_socket import car_endpoint
 from server.db import Database
 from server.hub import CarHub
+from server.jobs import JobManager
 from server.recorder import Recorder
 from server.sessions_store import SessionReaders
 from server.settings import ServerSettings
@@ -64,12 +66,22 @@ def create_app(settings: ServerSettings) -> FastAPI:
             ack_interval_s=settings.ack_interval_s,
         )
         readers = SessionReaders()
+        job_manager = JobManager(
+            db,
+            settings.runs_dir.resolve(),
+            settings.jobs_dir.resolve(),
+            concurrency=settings.job_concurrency,
+            threads=settings.job_threads,
+            cancel_grace_s=settings.job_cancel_grace_s,
+        )
         app.state.settings = settings
         app.state.tokens = tokens
         app.state.db = db
         app.state.recorder = recorder
         app.state.hub = hub
         app.state.readers = readers
+        app.state.jobs = job_manager
+        job_manager.start()
         await hub.start()
         # Everything built so far (modules, app, ORM) lives as long as the process: keep it out of the
         # cyclic GC's full collections, which otherwise scan ~100k objects and stall every car for ~30 ms.
@@ -78,13 +90,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
             yield
         finally:
             await hub.stop()
+            await asyncio.to_thread(job_manager.close)  # waits up to the cancel grace per job
             recorder.close()
             readers.close()
             db.close()
 
     app = FastAPI(
         title="drivelab server",
-        summary="Lab console for end-to-end driving: cars, commands, recording sessions.",
+        summary="Lab console for end-to-end driving: cars, commands, recording sessions, training jobs.",
         description="REST API of the drivelab lab server. Every route except /api/health needs the operator "
         "token as `Authorization: Bearer <token>`. Cars connect to the websocket /ws/car?token=<car token>; "
         "dashboards to /ws/viewer?token=<operator token>.",
@@ -93,6 +106,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.include_router(health.router)
     app.include_router(cars.router)
     app.include_router(sessions.router)
+    app.include_router(jobs.router)
     app.add_api_websocket_route("/ws/car", car_endpoint)
     app.add_api_websocket_route("/ws/viewer", viewer_endpoint)
     if settings.web_dir.is_dir():

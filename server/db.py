@@ -6,7 +6,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from sqlalchemy import Float, Integer, String, bindparam, create_engine, event, select, update
+from sqlalchemy import Float, Integer, String, Text, bindparam, create_engine, event, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
@@ -46,6 +46,27 @@ class SessionRow(Base):
         if self.first_capture_time is None or self.last_capture_time is None:
             return 0.0
         return self.last_capture_time - self.first_capture_time
+
+
+class JobRow(Base):
+    """One background job (a training run): its request, state, progress file and result."""
+
+    __tablename__ = "jobs"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))  # train
+    status: Mapped[str] = mapped_column(String(16), index=True)  # queued|running|succeeded|failed|cancelled
+    params: Mapped[str] = mapped_column(Text)  # the validated request body, JSON
+    created_at: Mapped[float] = mapped_column(Float)
+    started_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    finished_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    pid: Mapped[int | None] = mapped_column(Integer, nullable=True)  # also its process group id
+    job_dir: Mapped[str] = mapped_column(String(1024))  # progress.jsonl, stderr.log, stdout.json
+    run_dir: Mapped[str] = mapped_column(String(1024))
+    model_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    metrics: Mapped[str | None] = mapped_column(Text, nullable=True)  # JSON of the card's metrics
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    exit_code: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
 
 def make_engine(url: str) -> Engine:
@@ -148,6 +169,35 @@ class Database:
                 row.deleted_at = now
             if path is not None:
                 row.path = path
+            return row
+
+    def add_job(self, row: JobRow) -> None:
+        with self.session() as s:
+            s.add(row)
+
+    def get_job(self, job_id: str) -> JobRow | None:
+        with self.session() as s:
+            return s.get(JobRow, job_id)
+
+    def list_jobs(
+        self, *, statuses: tuple[str, ...] | None = None, oldest_first: bool = False
+    ) -> list[JobRow]:
+        """Jobs newest first (or oldest first), optionally only those in `statuses`."""
+        with self.session() as s:
+            order = JobRow.created_at.asc() if oldest_first else JobRow.created_at.desc()
+            q = select(JobRow).order_by(order)
+            if statuses is not None:
+                q = q.where(JobRow.status.in_(statuses))
+            return list(s.scalars(q))
+
+    def update_job(self, job_id: str, **fields: object) -> JobRow | None:
+        """Set columns of one job; returns the updated row (None when there is no such job)."""
+        with self.session() as s:
+            row = s.get(JobRow, job_id)
+            if row is None:
+                return None
+            for k, v in fields.items():
+                setattr(row, k, v)
             return row
 
     def close(self) -> None:

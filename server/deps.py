@@ -13,6 +13,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from server.auth import AuthError, TokenStore
 from server.db import Database
 from server.hub import CarHub
+from server.jobs import JobManager
 from server.recorder import Recorder
 from server.sessions_store import SessionReaders
 from server.settings import ServerSettings
@@ -44,6 +45,10 @@ async def get_readers(request: Request) -> SessionReaders:
     return request.app.state.readers  # type: ignore[no-any-return]
 
 
+async def get_jobs(request: Request) -> JobManager:
+    return request.app.state.jobs  # type: ignore[no-any-return]
+
+
 async def require_operator(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> None:
@@ -63,4 +68,5 @@ DbDep = Annotated[Database, Depends(get_db)]
 RecorderDep = Annotated[Recorder, Depends(get_recorder)]
 TokensDep = Annotated[TokenStore, Depends(get_tokens)]
 ReadersDep = Annotated[SessionReaders, Depends(get_readers)]
+JobsDep = Annotated[JobManager, Depends(get_jobs)]
 Operator = [Depends(require_operator)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from car_agent.wire import Ident
 from server.db import SessionRow
@@ -182,3 +182,90 @@ def frame_public(index: int, header: dict[str, Any], deleted: bool) -> FramePubl
         pose=tuple(pose) if pose else None,
         deleted=deleted,
     )
+
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+ACTIVE_JOB_STATUSES: tuple[str, ...] = ("queued", "running")
+
+
+class TrainJobCreate(BaseModel):
+    """A training run of `drivelab train` on recorded sessions of this server (nothing else)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["train"] = "train"
+    session_ids: Annotated[list[Ident], Field(min_length=1, max_length=64)]
+    architecture: Literal["linear", "conv3d"] = "linear"
+    # The paper's label shifts: -100..200 ms in 50 ms steps (one record at 20 Hz each).
+    label_shift_ms: Annotated[int, Field(ge=-100, le=200, multiple_of=50)] = 0
+    frames: Literal[1, 3] | None = None  # default: 1 for linear, 3 for conv3d
+    crop_top: Annotated[int, Field(ge=0, le=110)] = 0
+    label_field: Literal["steering", "label"] = "steering"
+    split: Literal["blocks", "interleaved", "random", "all"] | None = None  # default: by frames
+    n_folds: Annotated[int, Field(ge=2, le=10)] = 5
+    fold: Annotated[int, Field(ge=0, le=9)] = 0
+    epochs: Annotated[int, Field(ge=1, le=100)] = 100
+    patience: Annotated[int, Field(ge=1, le=100)] = 5
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+
+    @model_validator(mode="after")
+    def _fold_fits(self) -> TrainJobCreate:
+        if self.fold >= self.n_folds:
+            raise ValueError(f"fold {self.fold} does not exist with n_folds={self.n_folds}")
+        if self.split == "all" and self.fold != 0:
+            raise ValueError("split 'all' has no folds: leave fold at 0")
+        if len(set(self.session_ids)) != len(self.session_ids):
+            raise ValueError("session_ids lists a session twice")
+        return self
+
+
+class JobProgress(BaseModel):
+    """Where a training run is, from its progress JSONL (fields are null until the trainer reports them)."""
+
+    phase: Literal["queued", "loading", "training", "finished"]
+    epoch: int | None = None
+    max_epochs: int | None = None
+    train_samples: int | None = None
+    val_samples: int | None = None
+    train_loss: float | None = None
+    val_loss: float | None = None
+    val_mae: float | None = None
+    best_val_loss: float | None = None
+    best_epoch: int | None = None
+    samples_per_s: float | None = None
+    elapsed_s: float | None = None
+    eta_s: float | None = None  # to max_epochs
+    eta_if_no_improvement_s: float | None = None  # to an early stop
+
+
+class JobResult(BaseModel):
+    """A succeeded training run: its run folder (a model artifact), model id and the card's metrics."""
+
+    run_dir: str
+    model_id: str
+    metrics: dict[str, Any]
+
+
+class JobPublic(BaseModel):
+    """A background job as the REST API and the dashboard see it."""
+
+    job_id: str
+    kind: Literal["train"]
+    status: JobStatus
+    params: TrainJobCreate
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    queue_position: int | None  # 0 = next to start; null unless queued
+    progress: JobProgress
+    result: JobResult | None
+    error: str | None
+    exit_code: int | None
+
+
+class JobLog(BaseModel):
+    """The tail of a job's stderr."""
+
+    job_id: str
+    text: str
+    truncated: bool  # True when earlier output was left out

@@ -38,6 +38,11 @@ class ServerSettings(BaseSettings):
     sync_threads: int = Field(4, ge=1, le=64)
     viewer_telemetry_hz: float = Field(5.0, gt=0.0, le=50.0)
     viewer_queue_frames: int = Field(2, ge=1, le=64)  # per viewer and car: unsent latest frames kept
+    # Training jobs: how many trainer processes run at once (the rest wait in a FIFO queue), the torch
+    # CPU threads each gets (None: the trainer's default), and SIGTERM -> SIGKILL grace on cancel.
+    job_concurrency: int = Field(1, ge=1, le=16)
+    job_threads: int | None = Field(None, ge=1, le=256)
+    job_cancel_grace_s: float = Field(5.0, gt=0.0, le=120.0)
 
     @property
     def sqlite_path(self) -> Path:
@@ -54,6 +59,16 @@ class ServerSettings(BaseSettings):
     @property
     def trash_dir(self) -> Path:
         return self.data_dir / "trash"
+
+    @property
+    def runs_dir(self) -> Path:
+        """Run folders (model artifacts) of training jobs."""
+        return self.data_dir / "runs"
+
+    @property
+    def jobs_dir(self) -> Path:
+        """Per-job progress JSONL, stderr and stdout."""
+        return self.data_dir / "jobs"
 
     @property
     def loopback(self) -> bool:

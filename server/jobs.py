@@ -1,0 +1,325 @@
+"""Background training jobs: a FIFO queue of `drivelab train` subprocesses, N at a time (default one).
+
+Each job runs as its own process group (`start_new_session`), so cancel terminates the trainer and any
+child it started; a waiter thread per running job records the outcome in the jobs table. The server
+never imports the trainer: progress comes from the trainer's `--progress-jsonl` file and the result
+from the run folder, checked with `car_agent.artifact.read_artifact` (standard library only).
+
+Exceptions:
+    JobError
+    ├── JobNotFound      no job with that id
+    └── JobNotActive     cancel of a job that already finished
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+import uuid
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from car_agent.artifact import ArtifactError, read_artifact
+from server.db import Database, JobRow
+from server.models import JobLog, JobPublic, JobResult, TrainJobCreate
+from server.training_job import (
+    PROGRESS_FILE,
+    STDERR_FILE,
+    STDOUT_FILE,
+    last_error_line,
+    read_progress,
+    tail_text,
+    train_argv,
+)
+
+log = logging.getLogger(__name__)
+
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = "queued", "running", "succeeded", "failed", "cancelled"
+RESTARTED = "server restarted while the job was running"
+STOPPED = "server stopped while the job was running"
+
+
+class JobError(Exception):
+    """A job request that cannot be served."""
+
+
+class JobNotFound(JobError):
+    """No job with that id."""
+
+
+class JobNotActive(JobError):
+    """The job has already finished."""
+
+
+class JobManager:
+    """Owns the queue and the running trainer processes; every state change goes to the database."""
+
+    def __init__(
+        self,
+        db: Database,
+        runs_dir: Path,
+        jobs_dir: Path,
+        *,
+        concurrency: int = 1,
+        threads: int | None = None,
+        cancel_grace_s: float = 5.0,
+    ) -> None:
+        self.db = db
+        self.runs_dir = runs_dir
+        self.jobs_dir = jobs_dir
+        self.concurrency = concurrency
+        self.threads = threads
+        self.cancel_grace_s = cancel_grace_s
+        self._lock = threading.Lock()
+        self._queue: deque[str] = deque()
+        self._procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._waiters: dict[str, threading.Thread] = {}
+        self._cancelling: set[str] = set()
+        self._closing = False
+
+    def start(self) -> None:
+        """Mark jobs a crash left running as failed, queue the queued ones again (oldest first), run."""
+        for row in self.db.list_jobs(statuses=(RUNNING,)):
+            _kill_stale(row)
+            self.db.update_job(row.id, status=FAILED, error=RESTARTED, finished_at=time.time())
+            log.warning("job %s: %s", row.id, RESTARTED)
+        with self._lock:
+            self._queue.extend(r.id for r in self.db.list_jobs(statuses=(QUEUED,), oldest_first=True))
+            self._pump()
+
+    def submit(self, params: TrainJobCreate, session_paths: list[str]) -> JobRow:
+        """Queue a training run on these session folders; it starts when a slot is free."""
+        job_id = f"job-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        row = JobRow(
+            id=job_id,
+            kind=params.kind,
+            status=QUEUED,
+            params=json.dumps({"request": params.model_dump(mode="json"), "session_paths": session_paths}),
+            created_at=time.time(),
+            job_dir=str(self.jobs_dir / job_id),
+            run_dir=str(self.runs_dir / job_id),
+        )
+        Path(row.job_dir).mkdir(parents=True)
+        self.db.add_job(row)
+        with self._lock:
+            self._queue.append(job_id)
+            self._pump()
+        return self.db.get_job(job_id) or row
+
+    def cancel(self, job_id: str) -> JobRow:
+        """Drop a queued job, or terminate a running one's process group (SIGKILL after the grace time)."""
+        with self._lock:
+            row = self._row(job_id)
+            if row.status == QUEUED and job_id in self._queue:
+                self._queue.remove(job_id)
+                return self._set(job_id, status=CANCELLED, error="cancelled before it started")
+            proc = self._procs.get(job_id)
+            if proc is None:
+                raise JobNotActive(f"job {job_id} is already {row.status}")
+            self._cancelling.add(job_id)
+            _signal_group(proc, signal.SIGTERM)
+        threading.Timer(self.cancel_grace_s, _signal_group, (proc, signal.SIGKILL)).start()
+        return row
+
+    def wait(self, job_id: str, timeout_s: float) -> None:
+        """Until the job's process has ended and its outcome is recorded (tests and shutdown)."""
+        waiter = self._waiters.get(job_id)
+        if waiter is not None:
+            waiter.join(timeout_s)
+
+    def close(self) -> None:
+        """Stop every running job (they are marked failed: the server stopped); queued ones stay queued."""
+        with self._lock:
+            self._closing = True
+            procs = list(self._procs.values())
+            waiters = list(self._waiters.values())
+        for proc in procs:
+            _signal_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + self.cancel_grace_s
+        for proc, waiter in zip(procs, waiters, strict=True):
+            waiter.join(max(0.0, deadline - time.monotonic()))
+            if waiter.is_alive():
+                _signal_group(proc, signal.SIGKILL)
+                waiter.join(5.0)
+
+    # --- views -----------------------------------------------------------------------------------------
+    def public(self, row: JobRow) -> JobPublic:
+        """The REST view of a job: its state, progress from the JSONL file, result or error."""
+        stored = json.loads(row.params)
+        state = read_progress(Path(row.job_dir) / PROGRESS_FILE, queued=row.status == QUEUED)
+        with self._lock:
+            position = self._queue.index(row.id) if row.id in self._queue else None
+        result = None
+        if row.status == SUCCEEDED and row.model_id is not None:
+            result = JobResult(
+                run_dir=row.run_dir, model_id=row.model_id, metrics=json.loads(row.metrics or "{}")
+            )
+        return JobPublic(
+            job_id=row.id,
+            kind=row.kind,  # type: ignore[arg-type]
+            status=row.status,  # type: ignore[arg-type]
+            params=TrainJobCreate.model_validate(stored["request"]),
+            created_at=row.created_at,
+            started_at=row.started_at,
+            finished_at=row.finished_at,
+            queue_position=position,
+            progress=state.progress,
+            result=result,
+            error=row.error,
+            exit_code=row.exit_code,
+        )
+
+    def get(self, job_id: str) -> JobRow:
+        return self._row(job_id)
+
+    def log_tail(self, job_id: str, max_bytes: int) -> JobLog:
+        row = self._row(job_id)
+        text, truncated = tail_text(Path(row.job_dir) / STDERR_FILE, max_bytes)
+        return JobLog(job_id=job_id, text=text, truncated=truncated)
+
+    # --- internals -------------------------------------------------------------------------------------
+    def _row(self, job_id: str) -> JobRow:
+        row = self.db.get_job(job_id)
+        if row is None:
+            raise JobNotFound(f"no job {job_id}")
+        return row
+
+    def _set(self, job_id: str, **fields: object) -> JobRow:
+        row = self.db.update_job(job_id, **fields)
+        if row is None:
+            raise JobNotFound(f"no job {job_id}")
+        return row
+
+    def _pump(self) -> None:
+        """Start queued jobs while slots are free (caller holds the lock)."""
+        while not self._closing and self._queue and len(self._procs) < self.concurrency:
+            self._spawn(self._queue.popleft())
+
+    def _spawn(self, job_id: str) -> None:
+        row = self._row(job_id)
+        job_dir = Path(row.job_dir)
+        stored = json.loads(row.params)
+        params = TrainJobCreate.model_validate(stored["request"])
+        argv = train_argv(
+            params,
+            stored["session_paths"],
+            self.runs_dir,
+            job_id,
+            job_dir / PROGRESS_FILE,
+            threads=self.threads,
+        )
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            with open(job_dir / STDOUT_FILE, "wb") as out, open(job_dir / STDERR_FILE, "wb") as err:
+                proc = subprocess.Popen(
+                    argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=err,
+                    env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                    start_new_session=True,  # its own process group: cancel reaches the whole job
+                )
+        except OSError as exc:
+            self._set(
+                job_id, status=FAILED, error=f"could not start the trainer: {exc}", finished_at=time.time()
+            )
+            return
+        self._procs[job_id] = proc
+        self._set(job_id, status=RUNNING, started_at=time.time(), pid=proc.pid)
+        waiter = threading.Thread(target=self._wait, args=(job_id, proc), name=f"job-{job_id}", daemon=True)
+        self._waiters[job_id] = waiter
+        waiter.start()
+        log.info("job %s started (pid %d)", job_id, proc.pid)
+
+    def _wait(self, job_id: str, proc: subprocess.Popen[bytes]) -> None:
+        rc = proc.wait()
+        try:
+            self._record_outcome(job_id, rc)
+        except Exception:  # the waiter thread must always free the slot
+            log.exception("job %s: recording its outcome failed", job_id)
+            self.db.update_job(job_id, status=FAILED, error="recording the outcome failed", exit_code=rc)
+        finally:
+            with self._lock:
+                self._procs.pop(job_id, None)
+                self._waiters.pop(job_id, None)
+                self._cancelling.discard(job_id)
+                self._pump()
+
+    def _record_outcome(self, job_id: str, rc: int) -> None:
+        row = self._row(job_id)
+        now = time.time()
+        with self._lock:
+            cancelled, closing = job_id in self._cancelling, self._closing
+        if cancelled:
+            self._set(
+                job_id, status=CANCELLED, error="cancelled by the operator", exit_code=rc, finished_at=now
+            )
+        elif rc == 0:
+            try:
+                card = read_artifact(row.run_dir).card
+            except ArtifactError as exc:
+                self._set(
+                    job_id,
+                    status=FAILED,
+                    error=f"no valid model artifact: {exc}",
+                    exit_code=rc,
+                    finished_at=now,
+                )
+                return
+            self._set(
+                job_id,
+                status=SUCCEEDED,
+                model_id=card.model_id,
+                metrics=json.dumps(_json_safe(card.metrics), allow_nan=False),
+                exit_code=rc,
+                finished_at=now,
+            )
+        else:
+            state = read_progress(Path(row.job_dir) / PROGRESS_FILE)
+            stderr, _ = tail_text(Path(row.job_dir) / STDERR_FILE, 16 * 1024)
+            error = STOPPED if closing else state.error or last_error_line(stderr)
+            if error is None:
+                error = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+            self._set(job_id, status=FAILED, error=error, exit_code=rc, finished_at=now)
+        log.info("job %s finished with exit code %d", job_id, rc)
+
+
+def _json_safe(value: Any) -> Any:
+    """value with NaN/infinite floats as None and non-JSON leaves as strings (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, (str, int, bool)):
+        return value
+    return str(value)
+
+
+def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    """Signal the job's process group, if it is still there."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, sig)
+
+
+def _kill_stale(row: JobRow) -> None:
+    """Kill the process group a crashed server left running, only if its command line is this job's."""
+    if row.pid is None:
+        return
+    try:
+        cmdline = Path(f"/proc/{row.pid}/cmdline").read_bytes()
+    except OSError:
+        return  # gone (or no /proc): nothing to stop
+    if str(Path(row.job_dir) / PROGRESS_FILE).encode() in cmdline:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(row.pid, signal.SIGKILL)
