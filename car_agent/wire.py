@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, Literal, NoReturn, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
@@ -333,7 +333,7 @@ _server_adapter: TypeAdapter[Any] = TypeAdapter(Annotated[ServerMessage, Field(d
 # ---- encoding and decoding -------------------------------------------------------------------------------
 
 
-def _raise_for(exc: ValidationError, what: str, data: str | bytes) -> None:
+def _raise_for(exc: ValidationError, what: str, data: str | bytes) -> NoReturn:
     """Map a pydantic ValidationError onto the WireError subclass that says what was wrong."""
     errors = exc.errors(include_url=False)
     kinds = {e["type"] for e in errors}
@@ -355,13 +355,19 @@ def _raise_for(exc: ValidationError, what: str, data: str | bytes) -> None:
     raise InvalidValue(f"{what}: {where}: {first['msg']}") from None
 
 
-def _check_hello_version(data: str | bytes) -> None:
-    """A hello of another protocol version fails with VersionMismatch, whatever else differs in it."""
+def _json_object(data: str | bytes) -> dict[str, Any] | None:
+    """`data` parsed as a JSON object, or None (to look at a message that failed validation)."""
     try:
         raw = json.loads(data)
     except ValueError:
-        return
-    if isinstance(raw, dict) and raw.get("type") == "hello":
+        return None
+    return raw if isinstance(raw, dict) else None
+
+
+def _check_hello_version(data: str | bytes) -> None:
+    """A hello of another protocol version fails with VersionMismatch, whatever else differs in it."""
+    raw = _json_object(data)
+    if raw is not None and raw.get("type") == "hello":
         version = raw.get("protocol_version")
         if version != PROTOCOL_VERSION:
             raise VersionMismatch(f"hello: protocol version {version!r}, this side speaks {PROTOCOL_VERSION}")
@@ -404,7 +410,6 @@ def decode_frame(data: bytes) -> Frame:
         header = FrameHeader.model_validate_json(head)
     except ValidationError as exc:
         _raise_for(exc, "frame header", head)
-        raise  # unreachable: _raise_for always raises
     jpeg = bytes(data[end:])
     _check_jpeg(jpeg)
     return Frame(header, jpeg)
@@ -424,23 +429,14 @@ def decode_car_message(data: bytes | str) -> CarMessage:
     try:
         msg = _car_text_adapter.validate_json(data)
     except ValidationError as exc:
-        if _text_type(data) == "frame":
+        if (_json_object(data) or {}).get("type") == "frame":
             raise MalformedMessage("a frame must be a binary message") from None
         _raise_for(exc, "car message", data)
-        raise
     if isinstance(msg, Hello) and msg.protocol_version != PROTOCOL_VERSION:
         raise VersionMismatch(
             f"hello: protocol version {msg.protocol_version}, this side speaks {PROTOCOL_VERSION}"
         )
     return msg  # type: ignore[no-any-return]
-
-
-def _text_type(data: str) -> object:
-    try:
-        raw = json.loads(data)
-    except ValueError:
-        return None
-    return raw.get("type") if isinstance(raw, dict) else None
 
 
 def encode_server_message(msg: ServerMessage) -> str:
@@ -456,7 +452,6 @@ def decode_server_message(data: str | bytes) -> ServerMessage:
         return _server_adapter.validate_json(data)  # type: ignore[no-any-return]
     except ValidationError as exc:
         _raise_for(exc, "server message", data)
-        raise
 
 
 def parse_command_body(data: dict[str, Any]) -> AnyCommand:
@@ -465,4 +460,3 @@ def parse_command_body(data: dict[str, Any]) -> AnyCommand:
         return command_body_adapter.validate_python(data)  # type: ignore[no-any-return]
     except ValidationError as exc:
         _raise_for(exc, "command", json.dumps(data, default=str))
-        raise
