@@ -236,9 +236,8 @@ class Link:
         offset, rtt = self.clock.estimate()
         await ws.send(wire.encode_car_message(self._hello(offset, rtt)))
         self.stats.connects += 1
-        self._connected_at = (
-            time.monotonic()
-        )  # not a heartbeat: only the server's heartbeats feed the watchdog
+        # not a heartbeat: only the server's heartbeats feed the watchdog
+        self._connected_at = time.monotonic()
         self._set_connected(True)
         log.info("link up: %s (connection %d)", self.config.server, self.stats.connects)
         tasks = [

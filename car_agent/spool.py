@@ -203,4 +203,11 @@ class FrameStreamer:
                 self.encode_errors += 1
                 log.error("frame %d not spooled: %s", frame.header.seq, exc)
                 continue
-            self.on_spooled()
+            except Exception:  # a bug must not end the thread: every later frame would be lost unseen
+                self.encode_errors += 1
+                log.exception("frame %d not spooled", frame.header.seq)
+                continue
+            try:
+                self.on_spooled()
+            except Exception:
+                log.exception("on_spooled callback failed")

@@ -77,3 +77,30 @@ def test_streamer_encodes_frames_into_the_spool_and_never_blocks() -> None:
     bgr = cv2.imdecode(np.frombuffer(frames[0].jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert bgr is not None
     assert bgr[..., 2].mean() > 150 and bgr[..., 0].mean() < 50  # channel order survived the trip
+
+
+def test_streamer_outlives_a_failing_frame_and_a_failing_callback(caplog: pytest.LogCaptureFixture) -> None:
+    sp = Spool()
+    calls: list[int] = []
+
+    def flaky_notify() -> None:
+        calls.append(len(sp))
+        if len(calls) == 1:
+            raise RuntimeError("link gone")
+
+    class BuggyStreamer(FrameStreamer):
+        def encode(self, frame: OutgoingFrame) -> bytes:
+            if frame.header.seq == 2:
+                raise TypeError("a bug in the encoder")
+            return super().encode(frame)
+
+    streamer = BuggyStreamer(sp, on_spooled=flaky_notify)
+    img = np.zeros((12, 16, 3), np.uint8)
+    for seq in (1, 2, 3):
+        streamer.offer(OutgoingFrame(img, header(seq)))
+    with caplog.at_level(logging.ERROR, logger="car_agent.spool"):
+        streamer.start()
+        streamer.close()
+    assert [seq for seq, _ in sp.after(-1)] == [1, 3] and streamer.encode_errors == 1
+    assert calls == [1, 2]  # the callback failed once and was called again for the next frame
+    assert "on_spooled callback failed" in caplog.text
