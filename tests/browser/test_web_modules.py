@@ -257,3 +257,26 @@ def test_arrow_keys_drive_unless_a_text_like_control_has_the_focus(modules: Any)
         "text": True, "number": True, "range": True, "select": True,
         "radio": False, "checkbox": False, "button": False, "body": False, "window": False,
     }  # fmt: skip
+
+
+JOBS_JS = """
+async () => {
+  const { formatEta, formatProgress } = await import('/js/jobs_panel.js');
+  return {
+    eta: [formatEta(42.4), formatEta(65), formatEta(null), formatEta(-1)],
+    progress: [
+      formatProgress({ status: 'queued', queue_position: 0, progress: { phase: 'queued' } }),
+      formatProgress({ status: 'running', progress: { phase: 'loading' } }),
+      formatProgress({ status: 'running', progress: { phase: 'training', epoch: 3, max_epochs: 20 } }),
+    ],
+  };
+}
+"""
+
+
+def test_jobs_panel_formats_progress_and_eta(modules: Any) -> None:
+    out = modules.evaluate(JOBS_JS)
+    assert out == {
+        "eta": ["42 s", "1 m 05 s", "–", "–"],
+        "progress": ["queued (#1)", "loading data…", "epoch 3 / 20"],
+    }

@@ -98,6 +98,23 @@ export class ApiClient {
   stopSession(sessionId) {
     return this.request("POST", `/api/sessions/${encodeURIComponent(sessionId)}/stop`);
   }
+
+  listSessions() {
+    return this.request("GET", "/api/sessions");
+  }
+
+  listJobs() {
+    return this.request("GET", "/api/jobs");
+  }
+
+  /** Queue a training job (body: TrainJobCreate); resolves with the JobPublic. */
+  startJob(body) {
+    return this.request("POST", "/api/jobs", body);
+  }
+
+  cancelJob(jobId) {
+    return this.request("POST", `/api/jobs/${encodeURIComponent(jobId)}/cancel`);
+  }
 }
 
 /** A command result {command_id, status, detail} must say "acked"; anything else is an ApiError. */

@@ -4,6 +4,7 @@ import { ApiClient, AuthError } from "./api.js";
 import { TokenPrompt, TokenStore } from "./auth.js";
 import { CarCard } from "./car_card.js";
 import { DriveController, releaseFocusAfterPointer } from "./driving.js";
+import { JobsPanel } from "./jobs_panel.js";
 import { Notices } from "./notices.js";
 import { driveMessage, estopMessage } from "./protocol.js";
 import { ViewerConnection } from "./viewer.js";
@@ -31,6 +32,7 @@ class Dashboard {
       onUnauthorised: () => this.askForToken("The server refused the token."),
       onHandshakeFailed: () => this.checkTokenAfterFailedHandshake(),
     });
+    this.jobs = new JobsPanel(this.api, (call) => this.run(call), (text) => this.notices.error(text));
     this.driving = new DriveController({
       getTarget: () => this.driveTarget,
       canDrive: (carId) => this.cars.get(carId)?.mode === "user",
@@ -53,8 +55,10 @@ class Dashboard {
     $("estop-all").addEventListener("click", () => this.estopAll("button"));
     $("change-token").addEventListener("click", () => this.askForToken(""));
     this.driving.start();
-    if (this.tokens.get()) this.viewer.start();
-    else this.askForToken("");
+    if (this.tokens.get()) {
+      this.viewer.start();
+      this.jobs.start();
+    } else this.askForToken("");
   }
 
   async askForToken(reason) {
@@ -67,6 +71,8 @@ class Dashboard {
       this.asking = false;
     }
     this.viewer.restart();
+    if (this.jobs.started) this.jobs.refresh();
+    else this.jobs.start();
   }
 
   /** A websocket handshake failure hides its HTTP status from the page; ask the REST API whether it is the token. */
@@ -127,8 +133,13 @@ class Dashboard {
     return {
       command: (carId, body) => this.run(() => this.api.command(carId, body)),
       estop: (carId) => this.estop(carId, "button"),
-      toggleRecording: (carId, recording) =>
-        this.run(() => (recording ? this.api.stopSession(recording.session_id) : this.api.startSession(carId))),
+      toggleRecording: async (carId, recording) => {
+        const result = await this.run(() =>
+          recording ? this.api.stopSession(recording.session_id) : this.api.startSession(carId),
+        );
+        if (recording) this.jobs.refreshSessions(); // a stopped session can be trained on
+        return result;
+      },
       selectDriveTarget: (carId) => {
         this.driveTarget = carId;
         for (const [id, card] of this.cards) card.setDriveTarget(id === carId);

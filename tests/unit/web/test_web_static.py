@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 WEB = Path(__file__).resolve().parents[3] / "web"
 INDEX = WEB / "index.html"
 
@@ -48,11 +50,29 @@ def test_css_has_no_remote_urls() -> None:
             assert "//" not in url, f"{sheet.name} loads a remote resource: {url}"
 
 
-def test_test_ids_used_by_main_exist_in_the_page() -> None:
-    used = set(re.findall(r'\$\("([a-z0-9-]+)"\)', read(WEB / "js" / "main.js")))
+@pytest.mark.parametrize("module", ["main.js", "jobs_panel.js"])
+def test_test_ids_looked_up_by_a_module_exist_in_the_page(module: str) -> None:
+    used = set(re.findall(r'\$\("([a-z0-9-]+)"\)', read(WEB / "js" / module)))
     present = set(re.findall(r'data-testid="([a-z0-9-]+)"', read(INDEX)))
-    assert used, "main.js looks up no elements: the parser is out of date"
-    assert used <= present, f"main.js looks up test ids missing from index.html: {sorted(used - present)}"
+    assert used, f"{module} looks up no elements: the parser is out of date"
+    assert used <= present, f"{module} looks up test ids missing from index.html: {sorted(used - present)}"
+
+
+def test_the_jobs_form_offers_what_the_server_accepts() -> None:
+    from server.models import TrainJobCreate
+
+    html = read(INDEX)
+    section = re.search(r'<section class="jobs".*?</section>', html, flags=re.DOTALL)
+    assert section is not None
+    arch = re.search(r'data-testid="job-architecture">(.*?)</select>', section[0], flags=re.DOTALL)
+    shift = re.search(r'data-testid="job-label-shift">(.*?)</select>', section[0], flags=re.DOTALL)
+    assert arch is not None and shift is not None
+    arch_values = re.findall(r'value="([^"]+)"', arch[1])
+    shift_values = [int(v) for v in re.findall(r'value="([^"]+)"', shift[1])]
+    assert arch_values == ["linear", "conv3d"] and shift_values == list(range(-100, 201, 50))
+    for a in arch_values:
+        for v in shift_values:
+            TrainJobCreate(session_ids=["s"], architecture=a, label_shift_ms=v)  # raises if refused
 
 
 def test_roles_used_by_the_card_exist_in_the_template() -> None:
