@@ -213,8 +213,5 @@ def build_dataset(sources: Sequence[RecordSet], config: DatasetConfig, *, thread
     if config.crop_top >= h:
         raise DatasetError(f"crop_top {config.crop_top} leaves no rows of a {h}-row frame")
     frames = torch.from_numpy(np.stack([img[config.crop_top :] for img in images]))  # (N, H', W, 3) uint8
-    row = {int(r): i for i, r in enumerate(needed.tolist())}
-    rows = torch.tensor(
-        np.vectorize(row.__getitem__, otypes=[np.int64])(index.frame_records), dtype=torch.int64
-    )
+    rows = torch.from_numpy(np.searchsorted(needed, index.frame_records).astype(np.int64))  # needed is sorted
     return FrameDataset(frames, needed, rows, torch.from_numpy(index.labels.copy()), index, config)
