@@ -168,3 +168,20 @@ def test_the_server_with_jobs_does_not_import_torch_or_the_trainer(tmp_path: Pat
         [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.slow
+def test_a_failing_trainer_makes_the_job_failed_with_its_error(tmp_path: Path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    jobs = JobManager(db, tmp_path / "runs", tmp_path / "jobs")
+    jobs.start()
+    try:
+        row = jobs.submit(TrainJobCreate(session_ids=["gone"], epochs=1), [str(tmp_path / "no-such-session")])
+        jobs.wait(row.id, timeout_s=120)
+        public = jobs.public(jobs.get(row.id))
+        assert public.status == "failed" and public.exit_code == 1 and public.result is None
+        assert public.error and "no-such-session" in public.error, public.error
+        assert "no-such-session" in jobs.log_tail(row.id, 4096).text
+    finally:
+        jobs.close()
+        db.close()
