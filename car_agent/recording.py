@@ -560,10 +560,14 @@ class SessionReader:
         """The JPEG bytes of frame i, exactly as received."""
         return self._read(self._index(i), False, True)[1]
 
-    def __getitem__(self, i: int) -> FrameRecord:
+    def record(self, i: int, *, with_jpeg: bool = True) -> FrameRecord:
+        """Frame i as a FrameRecord; with_jpeg=False reads only its telemetry (jpeg is then b"")."""
         j = self._index(i)
-        h, data = self._read(j, True, True)
+        h, data = self._read(j, True, with_jpeg)
         return _record(j, h, data)
+
+    def __getitem__(self, i: int) -> FrameRecord:
+        return self.record(i)
 
     def __iter__(self) -> Iterator[FrameRecord]:
         for j in range(len(self._offsets)):

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from car_agent.recording import FrameRecord
 from car_agent.wire import Ident
 from server.db import SessionRow
 
@@ -162,26 +164,10 @@ class FrameMarksPublic(BaseModel):
     deleted: list[int]
 
 
-def frame_public(index: int, header: dict[str, Any], deleted: bool) -> FramePublic:
-    pose = header.get("pose")
-    return FramePublic(
-        index=index,
-        segment=header["segment"],
-        seq=header["seq"],
-        capture_time=header["capture_time"],
-        wall_time=header["wall_time"],
-        steering=header["steering"],
-        throttle=header["throttle"],
-        pilot_steering=header.get("pilot_steering"),
-        pilot_throttle=header.get("pilot_throttle"),
-        label=header.get("label"),
-        mode=header["mode"],
-        compute_ms=header.get("compute_ms"),
-        latency_ms=header.get("latency_ms"),
-        speed=header.get("speed"),
-        pose=tuple(pose) if pose else None,
-        deleted=deleted,
-    )
+def frame_public(record: FrameRecord, deleted: bool) -> FramePublic:
+    """The REST view of a stored frame: its telemetry, without the JPEG."""
+    fields = {f.name: getattr(record, f.name) for f in dataclasses.fields(record) if f.name != "jpeg"}
+    return FramePublic(**fields, deleted=deleted)
 
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]

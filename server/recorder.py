@@ -224,8 +224,8 @@ class Recorder:
     def _close_orphan(self, row: SessionRow) -> SessionRow:
         with rec.SessionReader(row.path) as r:
             n = len(r)
-            first = r.header(0)["capture_time"] if n else None
-            last = r.header(-1)["capture_time"] if n else None
+            first = r.record(0, with_jpeg=False).capture_time if n else None
+            last = r.record(-1, with_jpeg=False).capture_time if n else None
         self.db.update_progress(row.id, n, first, last)
         out = self.db.set_status(row.id, STOPPED)
         assert out is not None

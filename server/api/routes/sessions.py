@@ -96,7 +96,8 @@ def list_frames(
     """Telemetry rows of the durable frames [offset, offset+limit)."""
     r = _reader(db, readers, session_id)
     n = len(r)
-    frames = [frame_public(i, r.header(i), i in r.deleted) for i in range(offset, min(n, offset + limit))]
+    indexes = range(offset, min(n, offset + limit))
+    frames = [frame_public(r.record(i, with_jpeg=False), i in r.deleted) for i in indexes]
     return FramePage(session_id=session_id, total=n, offset=offset, frames=frames)
 
 
