@@ -33,6 +33,12 @@ chromium:
 
 PY_DIRS := drivelab car_agent server trainer tests benchmarks
 
+# donkeycar's own tub reader checks our tub export; its wheel pins numpy<2, so it is fetched without
+# dependencies and the test loads only its tub modules.
+DONKEY_WHEEL := $(VENV)/peers/donkeycar-5.3.0-py3-none-any.whl
+$(DONKEY_WHEEL): $(BIN)/python
+	$(BIN)/python -m pip download --quiet --no-deps donkeycar==5.3.0 -d $(VENV)/peers
+
 # The PostgreSQL test runs a throwaway cluster; Debian's server package provides initdb and pg_ctl.
 postgres:
 	@command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || { \
@@ -47,7 +53,7 @@ typecheck: $(VENV)/.installed
 	$(BIN)/mypy
 
 # pytest exits 5 when it collects nothing: that must fail, so it is not mapped to success.
-pytest: $(VENV)/.installed chromium postgres
+pytest: $(VENV)/.installed $(DONKEY_WHEEL) chromium postgres
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
