@@ -105,6 +105,8 @@ async def _serve(ws: WebSocket, hub: CarHub, link: CarLink) -> None:
         elif isinstance(msg, wire.ClockReport):
             link.clock_offset_s = msg.clock_offset_s
         elif isinstance(msg, wire.Event):
-            log.info("car %s event %s (%s): %s", link.car_id, msg.kind, msg.source, msg.detail)
+            facts = {"lap": msg.lap, "lap_time_s": msg.lap_time_s, "seq": msg.seq, "position": msg.position}
+            shown = " ".join(f"{k}={v}" for k, v in facts.items() if v is not None)
+            log.info("car %s event %s (%s) %s %s", link.car_id, msg.kind, msg.source, shown, msg.detail)
         elif isinstance(msg, wire.Hello):
             raise wire.MalformedMessage("hello may only be sent once per connection")
