@@ -147,7 +147,7 @@ class CarHub:
         link.close = close
         link.last_seen = time.time()
         # A session left recording by a crash continues; reopening scans its files, so not on the loop.
-        await asyncio.to_thread(self.recorder.resume, hello.car_id)
+        await self.recorder.resume_in_pool(hello.car_id)
         link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
         log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
@@ -325,6 +325,8 @@ class CarHub:
             if batch:
                 done = {a.car_id for a in await self.recorder.commit(batch)}
                 failed = {a.car_id for a in batch} - done
+            # A recording stopped meanwhile is not in the batch: its last frames are durable once it closed.
+            await self.recorder.wait_closed(snapshot)
             for car_id, (link, boot, seq) in snapshot.items():
                 if car_id in failed:
                     link.ack_pending = True

@@ -14,6 +14,7 @@ import os
 import secrets
 import threading
 import time
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,18 +96,38 @@ class Recorder:
         self._start_lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
         self._dirty: set[str] = set()
+        self._opening: set[str] = set()  # cars whose start or resume is in the pool
+        self._closing: dict[str, asyncio.Future[None]] = {}  # cars whose stop is closing the writer
         self._progress_at = time.monotonic()
 
     # ---- lifecycle ----------------------------------------------------------------------------------
 
-    def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
-        """Open a new session for car_id; raises AlreadyRecording. Thread-safe (REST runs it in a pool)."""
-        with self._start_lock:
-            return self._start(car_id, state, source)
+    # self.active is changed only on the event loop's thread (the commit task iterates it); the blocking
+    # part of start and resume (files, fsync, database) runs in the pool through start_in_pool/resume_in_pool.
 
-    def _start(self, car_id: str, state: CarState | None, source: str) -> SessionRow:
-        if car_id in self.active:
-            raise AlreadyRecording(f"car {car_id} is already recording {self.active[car_id].session_id}")
+    def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+        """Open a new session for car_id, blocking; raises AlreadyRecording. Call on the loop's thread."""
+        with self._start_lock:
+            if car_id in self.active:
+                raise AlreadyRecording(f"car {car_id} is already recording {self.active[car_id].session_id}")
+            row, active = self._create(car_id, state, source)
+            self.active[car_id] = active
+            return row
+
+    async def start_in_pool(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+        """start() with the files and the database in the pool; raises AlreadyRecording."""
+        if car_id in self.active or car_id in self._opening:
+            raise AlreadyRecording(f"car {car_id} is already recording")
+        self._opening.add(car_id)
+        try:
+            loop = asyncio.get_running_loop()
+            row, active = await loop.run_in_executor(self._pool, self._create, car_id, state, source)
+        finally:
+            self._opening.discard(car_id)
+        self.active[car_id] = active
+        return row
+
+    def _create(self, car_id: str, state: CarState | None, source: str) -> tuple[SessionRow, ActiveRecording]:
         session_id = new_session_id()
         path = self.sessions_dir / session_id
         meta = rec.SessionMeta(
@@ -134,14 +155,32 @@ class Recorder:
             path=str(path),
         )
         self.db.add_session(row)
-        self.active[car_id] = ActiveRecording(session_id, car_id, writer)
         log.info("car %s: recording session %s", car_id, session_id)
-        return row
+        return row, ActiveRecording(session_id, car_id, writer)
 
     def resume(self, car_id: str) -> ActiveRecording | None:
-        """Reopen a session the database still marks recording (server restarted mid-session)."""
+        """Reopen a session the database still marks recording (server restarted mid-session), blocking."""
         if car_id in self.active:
             return self.active[car_id]
+        active = self._reopen(car_id)
+        if active is not None:
+            self.active[car_id] = active
+        return active
+
+    async def resume_in_pool(self, car_id: str) -> ActiveRecording | None:
+        """resume() with the scan of the session's files in the pool."""
+        if car_id in self.active or car_id in self._opening:
+            return self.active.get(car_id)
+        self._opening.add(car_id)
+        try:
+            active = await asyncio.get_running_loop().run_in_executor(self._pool, self._reopen, car_id)
+        finally:
+            self._opening.discard(car_id)
+        if active is not None:
+            self.active[car_id] = active
+        return active
+
+    def _reopen(self, car_id: str) -> ActiveRecording | None:
         row = self.db.recording_session_for(car_id)
         if row is None:
             return None
@@ -151,12 +190,10 @@ class Recorder:
             log.error("car %s: cannot resume session %s (%s); marking it stopped", car_id, row.id, exc)
             self.db.set_status(row.id, STOPPED)
             return None
-        active = ActiveRecording(
+        log.info("car %s: resumed session %s at frame %d", car_id, row.id, writer.count)
+        return ActiveRecording(
             row.id, car_id, writer, first_capture=row.first_capture_time, last_capture=row.last_capture_time
         )
-        self.active[car_id] = active
-        log.info("car %s: resumed session %s at frame %d", car_id, row.id, writer.count)
-        return active
 
     def append(
         self, active: ActiveRecording, boot_id: str, h: FrameHeader, jpeg: bytes, offset: float
@@ -191,8 +228,19 @@ class Recorder:
             raise NotRecording(f"car {car_id} is not recording")
         self._dirty.discard(car_id)
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self._pool, active.writer.close)
+        closing = loop.run_in_executor(self._pool, active.writer.close)
+        self._closing[car_id] = closing
+        try:
+            await closing
+        finally:
+            self._closing.pop(car_id, None)
         return await loop.run_in_executor(self._pool, self._finish, active)
+
+    async def wait_closed(self, car_ids: Iterable[str]) -> None:
+        """Until the stops in progress of these cars have closed their writers (synced the last frames)."""
+        pending = [self._closing[c] for c in car_ids if c in self._closing]
+        if pending:
+            await asyncio.gather(*(asyncio.shield(f) for f in pending), return_exceptions=True)
 
     def _write_progress(self, rows: list[tuple[str, int, float | None, float | None]]) -> None:
         try:

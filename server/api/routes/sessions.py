@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
-from fastapi.concurrency import run_in_threadpool
 
 from car_agent import recording as rec
 from server.db import DELETED, SessionRow
@@ -44,7 +43,7 @@ async def start_session(body: SessionCreate, hub: HubDep, recorder: RecorderDep)
     if link is None or not link.connected:
         raise HTTPException(status.HTTP_409_CONFLICT, f"car {body.car_id} is not connected")
     try:
-        row = await run_in_threadpool(recorder.start, body.car_id, link.state)
+        row = await recorder.start_in_pool(body.car_id, link.state)
     except AlreadyRecording as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     hub.notify_recording(body.car_id, row.id, True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -100,3 +102,53 @@ def test_hub_dedups_records_and_acks_once_durable(tmp_path: Path) -> None:
     assert frame_acks and frame_acks[-1].seq == 3 and frame_acks[-1].boot_id == "b1"
     assert [m.seq for m in frame_acks] == sorted(m.seq for m in frame_acks)
     db.close()
+
+
+def test_no_frame_ack_before_a_stopping_session_is_durable(tmp_path: Path) -> None:
+    """Stop takes the car out of the commit batch: no ack for its last frames until close synced them."""
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=2)
+    closed = threading.Event()
+
+    async def run() -> tuple[list[wire.FrameAck], bool]:
+        hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
+        await hub.start()
+        out: asyncio.Queue[str] = asyncio.Queue()
+
+        async def close(code: int, reason: str) -> None:
+            pass
+
+        link = await hub.connect(_hello("c1", "b1"), out, close)
+        await recorder.start_in_pool("c1", link.state)
+        writer = recorder.active["c1"].writer
+        real_close = writer.close
+
+        def slow_close() -> None:
+            time.sleep(0.3)  # a slow final fsync
+            real_close()
+            closed.set()
+
+        writer.close = slow_close  # type: ignore[method-assign]
+        for seq in range(3):
+            hub.on_frame(link, _frame(seq))
+        stopping = asyncio.create_task(recorder.stop("c1"))
+        await asyncio.sleep(0)  # the stop has popped the recording and started closing
+        acked_early = False
+        acks: list[wire.FrameAck] = []
+        while not stopping.done() or not out.empty():
+            try:
+                msg = wire.decode_server_message(await asyncio.wait_for(out.get(), 0.05))
+            except TimeoutError:
+                continue
+            if isinstance(msg, wire.FrameAck):
+                acked_early = acked_early or not closed.is_set()
+                acks.append(msg)
+        await stopping
+        await hub.stop()
+        return acks, acked_early
+
+    acks, acked_early = asyncio.run(run())
+    recorder.close()
+    db.close()
+    assert acks and acks[-1].seq == 2
+    assert not acked_early
