@@ -85,7 +85,7 @@ class TokenStore:
 
     def car_token(self, car_id: str) -> str:
         """The token of car_id, generated (and saved) on first request."""
-        if not _CAR_ID.match(car_id):
+        if not _CAR_ID.fullmatch(car_id):  # match() with `$` would let "car\n" through
             raise ValueError(f"invalid car id {car_id!r}")
         with self._lock:
             cars: dict[str, str] = self._data["cars"]

@@ -24,14 +24,15 @@ _EXAMPLES: dict[str, Any] = {
 }
 
 
+# The two reads are async: the hub's dicts change on the event loop, so a pool thread must not iterate them.
 @router.get("", response_model=list[CarPublic])
-def list_cars(hub: HubDep) -> list[CarPublic]:
+async def list_cars(hub: HubDep) -> list[CarPublic]:
     """Every car seen since the server started, connected or not."""
     return [car_public(hub, link) for link in hub.cars.values()]
 
 
 @router.get("/{car_id}", response_model=CarPublic)
-def get_car(car_id: str, hub: HubDep) -> CarPublic:
+async def get_car(car_id: str, hub: HubDep) -> CarPublic:
     link = hub.cars.get(car_id)
     if link is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no car {car_id}")
