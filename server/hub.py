@@ -127,6 +127,9 @@ class CarHub:
         self, hello: wire.Hello, out: asyncio.Queue[str], close: Callable[[int, str], Awaitable[None]]
     ) -> CarLink:
         """Register a car that said hello; replaces (closes) an older link of the same car."""
+        # A session left recording by a crash continues; reopening scans its files, so not on the loop. Done
+        # before the link shows as connected, so a REST start cannot race the resume.
+        await self.recorder.resume_in_pool(hello.car_id)
         link = self.cars.get(hello.car_id)
         if link is not None and link.connected and link.close is not None:
             log.warning("car %s: new connection replaces the old one", hello.car_id)
@@ -146,8 +149,6 @@ class CarHub:
         link.out = out
         link.close = close
         link.last_seen = time.time()
-        # A session left recording by a crash continues; reopening scans its files, so not on the loop.
-        await self.recorder.resume_in_pool(hello.car_id)
         link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
         log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
