@@ -56,6 +56,7 @@ class WireCar:
     _rx: asyncio.Task[None] | None = None
     _acked: asyncio.Event = field(default_factory=asyncio.Event)
     _got_command: asyncio.Event = field(default_factory=asyncio.Event)
+    _heartbeat: asyncio.Event = field(default_factory=asyncio.Event)
 
     async def __aenter__(self) -> WireCar:
         await self.connect()
@@ -111,6 +112,11 @@ class WireCar:
                 self._acked.clear()
                 await self._acked.wait()
 
+    async def wait_registered(self, timeout_s: float = 10.0) -> None:
+        """Until the server has registered this car (its hub sends the first heartbeat then); TimeoutError."""
+        async with asyncio.timeout(timeout_s):
+            await self._heartbeat.wait()
+
     async def wait_command(self, kind: str, timeout_s: float = 5.0) -> ReceivedCommand:
         """The first received command of this kind (waiting for it)."""
         async with asyncio.timeout(timeout_s):
@@ -153,6 +159,7 @@ class WireCar:
                 if isinstance(msg, wire.Heartbeat):
                     self.heartbeats += 1
                     self.last_heartbeat = time.monotonic()
+                    self._heartbeat.set()
                 elif isinstance(msg, wire.FrameAck):
                     if msg.boot_id == self.boot_id:
                         self.acked_seq = msg.seq

@@ -18,7 +18,7 @@ def _record(server: LiveServer, car_id: str, n: int) -> str:
             WireCar(server.car_url(car_id), car_id) as car,
             httpx.AsyncClient(base_url=server.base_url, headers=server.headers) as client,
         ):
-            await asyncio.sleep(0.05)
+            await car.wait_registered()
             sid = (await client.post("/api/sessions", json={"car_id": car_id})).json()["session_id"]
             assert (await client.post("/api/sessions", json={"car_id": car_id})).status_code == 409
             for seq in range(n):

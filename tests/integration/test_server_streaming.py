@@ -74,7 +74,7 @@ def test_commands_round_trip_with_acks(live_server: LiveServer) -> None:
             WireCar(live_server.car_url("car-b"), "car-b") as car,
             httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as client,
         ):
-            await asyncio.sleep(0.05)
+            await car.wait_registered()
             r = await client.post("/api/cars/car-b/commands", json={"kind": "set_mode", "mode": "teacher"})
             assert r.json()["status"] == "acked", r.text
             r = await client.post("/api/cars/car-b/commands", json={"kind": "set_throttle", "throttle": 0.45})
