@@ -86,10 +86,17 @@ def test_hub_dedups_records_and_acks_once_durable(tmp_path: Path) -> None:
         row = recorder.start("c1", link.state)
         for seq in (0, 1, 2, 1, 2, 3):  # 1 and 2 replayed
             hub.on_frame(link, _frame(seq))
-        await asyncio.sleep(0.2)
+        sent: list[str] = []
+
+        def acked(seq: int) -> bool:
+            msgs = (wire.decode_server_message(m) for m in sent)
+            return any(isinstance(m, wire.FrameAck) and m.seq == seq for m in msgs)
+
+        async with asyncio.timeout(10):
+            while not acked(3):
+                sent.append(await out.get())
         await recorder.stop("c1")
         await hub.stop()
-        sent = []
         while not out.empty():
             sent.append(out.get_nowait())
         assert db.get_session(row.id).frame_count == 4  # type: ignore[union-attr]
