@@ -97,7 +97,8 @@ def _car_env(token: str) -> dict[str, str]:
     return {**os.environ, "DRIVELAB_CAR_TOKEN": token}
 
 
-def _stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
+    """SIGINT (the CLI's clean shutdown), then SIGKILL if it does not exit within timeout_s."""
     if proc.poll() is not None:
         return
     proc.send_signal(signal.SIGINT)
@@ -148,7 +149,7 @@ def _up_server_class() -> Any:
                 super().handle_exit(sig, frame)
 
         def _stop_car_then_server(self, car: subprocess.Popen[bytes]) -> None:
-            _stop_process(car)  # its last frames are still acknowledged by the running server
+            stop_process(car)  # its last frames are still acknowledged by the running server
             self.should_exit = True
 
     return UpServer
@@ -181,7 +182,7 @@ def run_up(args: argparse.Namespace) -> int:
         server.should_exit = True
         starter.join(5)
         if server.car is not None:
-            _stop_process(server.car)
+            stop_process(server.car)
     return 0 if server.started else 1
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -18,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
+from server.cli import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 CAR_ID = "sim-1"
@@ -37,18 +38,6 @@ def free_port() -> int:
 
 def _drivelab(*args: str) -> list[str]:
     return [sys.executable, "-m", "drivelab.cli", *args]
-
-
-def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
-    """SIGINT (the CLI's clean shutdown), then SIGKILL if it does not exit in time."""
-    if proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout_s)
 
 
 @dataclass
@@ -102,7 +91,7 @@ class LiveStack:
     def stop_server(self) -> None:
         """Stop the server process (the cars keep running and try to reconnect)."""
         server = self.procs[0]
-        stop_process(server)
+        stop_process(server, 10.0)
 
     def start_server(self) -> None:
         """Start the server again on the same port and data dir; return once it answers."""
@@ -112,7 +101,7 @@ class LiveStack:
         _wait(self, "server health", lambda: httpx.get(health, timeout=1).status_code == 200)
 
     def stop_car(self, proc: subprocess.Popen[bytes]) -> None:
-        stop_process(proc)
+        stop_process(proc, 10.0)
         self.procs.remove(proc)
 
     def command(self, body: dict[str, Any]) -> None:
@@ -129,7 +118,7 @@ class LiveStack:
 
     def stop(self) -> None:
         for proc in reversed(self.procs):
-            stop_process(proc)
+            stop_process(proc, 10.0)
         self.procs.clear()
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import httpx
 import pytest
 
+from server.cli import stop_process
 from server.runner import ThreadedServer
 from server.settings import ServerSettings
 
@@ -128,13 +129,8 @@ class ServerProcess(_Endpoints):
         self.proc.wait(timeout=10)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        if self.proc is not None:
+            stop_process(self.proc, 10.0)
 
     def log(self) -> str:
         return self.log_path.read_text() if self.log_path else ""
