@@ -5,7 +5,8 @@ All are `async def`: they only read app.state, and sync dependencies would each 
 
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -21,32 +22,14 @@ from server.settings import ServerSettings
 _bearer = HTTPBearer(auto_error=False, description="the operator token printed at start-up")
 
 
-async def get_settings(request: Request) -> ServerSettings:
-    return request.app.state.settings  # type: ignore[no-any-return]
+def _app_state(name: str) -> Callable[[Request], Awaitable[Any]]:
+    """A dependency returning app.state.<name> (what the lifespan opened)."""
 
+    async def get(request: Request) -> Any:
+        return getattr(request.app.state, name)
 
-async def get_hub(request: Request) -> CarHub:
-    return request.app.state.hub  # type: ignore[no-any-return]
-
-
-async def get_db(request: Request) -> Database:
-    return request.app.state.db  # type: ignore[no-any-return]
-
-
-async def get_recorder(request: Request) -> Recorder:
-    return request.app.state.recorder  # type: ignore[no-any-return]
-
-
-async def get_tokens(request: Request) -> TokenStore:
-    return request.app.state.tokens  # type: ignore[no-any-return]
-
-
-async def get_readers(request: Request) -> SessionReaders:
-    return request.app.state.readers  # type: ignore[no-any-return]
-
-
-async def get_jobs(request: Request) -> JobManager:
-    return request.app.state.jobs  # type: ignore[no-any-return]
+    get.__name__ = f"get_{name}"
+    return get
 
 
 async def require_operator(
@@ -62,11 +45,11 @@ async def require_operator(
         ) from exc
 
 
-SettingsDep = Annotated[ServerSettings, Depends(get_settings)]
-HubDep = Annotated[CarHub, Depends(get_hub)]
-DbDep = Annotated[Database, Depends(get_db)]
-RecorderDep = Annotated[Recorder, Depends(get_recorder)]
-TokensDep = Annotated[TokenStore, Depends(get_tokens)]
-ReadersDep = Annotated[SessionReaders, Depends(get_readers)]
-JobsDep = Annotated[JobManager, Depends(get_jobs)]
+SettingsDep = Annotated[ServerSettings, Depends(_app_state("settings"))]
+HubDep = Annotated[CarHub, Depends(_app_state("hub"))]
+DbDep = Annotated[Database, Depends(_app_state("db"))]
+RecorderDep = Annotated[Recorder, Depends(_app_state("recorder"))]
+TokensDep = Annotated[TokenStore, Depends(_app_state("tokens"))]
+ReadersDep = Annotated[SessionReaders, Depends(_app_state("readers"))]
+JobsDep = Annotated[JobManager, Depends(_app_state("jobs"))]
 Operator = [Depends(require_operator)]
