@@ -68,14 +68,19 @@ def _finite(v: Any) -> Any:
     return v
 
 
-def _events(path: Path) -> list[dict[str, Any]]:
+def _read_tail(path: Path, max_bytes: int) -> tuple[bytes, int]:
+    """The last max_bytes of a file and its whole size; (b"", 0) when there is no file yet."""
     try:
         with open(path, "rb") as f:
             size = f.seek(0, 2)
-            f.seek(max(0, size - MAX_PROGRESS_BYTES))
-            data = f.read()
+            f.seek(max(0, size - max_bytes))
+            return f.read(), size
     except FileNotFoundError:
-        return []
+        return b"", 0
+
+
+def _events(path: Path) -> list[dict[str, Any]]:
+    data, _ = _read_tail(path, MAX_PROGRESS_BYTES)
     events = []
     for line in data.split(b"\n"):
         # A torn last line (still being written) or a cut first line is skipped, never an error.
@@ -117,13 +122,7 @@ def read_progress(path: Path, *, queued: bool = False) -> ProgressState:
 
 def tail_text(path: Path, max_bytes: int) -> tuple[str, bool]:
     """The last max_bytes of a text file (decoded leniently) and whether earlier bytes were left out."""
-    try:
-        with open(path, "rb") as f:
-            size = f.seek(0, 2)
-            f.seek(max(0, size - max_bytes))
-            data = f.read()
-    except FileNotFoundError:
-        return "", False
+    data, size = _read_tail(path, max_bytes)
     return data.decode("utf-8", errors="replace"), size > max_bytes
 
 
