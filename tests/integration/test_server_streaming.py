@@ -63,6 +63,7 @@ def test_session_records_frames_byte_identical(live_server: LiveServer) -> None:
         r = client.get(f"/api/sessions/{sid}/frames/7.jpg")
         assert r.headers["content-type"] == "image/jpeg" and r.content == jpegs[7]
         assert client.get(f"/api/sessions/{sid}/frames/40.jpg").status_code == 404
+        assert client.get(f"/api/sessions/{sid}/frames/-1.jpg").status_code == 422  # no wrap-around
     with SessionReader(live_server.data_dir / "sessions" / sid) as reader:
         assert [f.jpeg for f in reader] == jpegs
         assert [f.seq for f in reader] == list(range(1, 41))

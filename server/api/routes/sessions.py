@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from car_agent import recording as rec
 from server.db import DELETED, SessionRow
@@ -105,7 +105,10 @@ def list_frames(
     response_class=Response,
     responses={200: {"content": {"image/jpeg": {}}, "description": "the JPEG exactly as the car sent it"}},
 )
-def frame_jpeg(session_id: str, index: int, db: DbDep, readers: ReadersDep) -> Response:
+def frame_jpeg(
+    session_id: str, index: Annotated[int, Path(ge=0)], db: DbDep, readers: ReadersDep
+) -> Response:
+    """One stored frame's JPEG; the index counts from 0 (a negative one would wrap to the last frames)."""
     r = _reader(db, readers, session_id)
     try:
         data = r.jpeg(index)
