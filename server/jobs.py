@@ -126,7 +126,9 @@ class JobManager:
                 raise JobNotActive(f"job {job_id} is already {row.status}")
             self._cancelling.add(job_id)
             _signal_group(proc, signal.SIGTERM)
-        threading.Timer(self.cancel_grace_s, _signal_group, (proc, signal.SIGKILL)).start()
+        killer = threading.Timer(self.cancel_grace_s, _signal_group, (proc, signal.SIGKILL))
+        killer.daemon = True  # a pending SIGKILL must not hold the server's exit (close() kills anyway)
+        killer.start()
         return row
 
     def wait(self, job_id: str, timeout_s: float) -> None:
