@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import struct
 
 import httpx
@@ -39,6 +40,23 @@ def test_rest_refuses_requests_without_a_valid_token(live_server: LiveServer) ->
             r = httpx.request(method, base + path, json=body, headers=headers)
             assert r.status_code == 401, (method, path, headers, r.status_code)
     assert httpx.get(f"{base}/api/cars", headers=live_server.headers).status_code == 200
+
+
+def test_every_api_route_but_health_needs_the_operator_token(live_server: LiveServer) -> None:
+    """Walks the OpenAPI paths, so a route added later without the token check fails here."""
+    with httpx.Client(base_url=live_server.base_url) as client:
+        paths = client.get("/openapi.json").json()["paths"]
+        checked = 0
+        for template, operations in paths.items():
+            path = re.sub(r"\{[^}]+\}", "1", template)
+            for method in operations:
+                r = client.request(method.upper(), path)
+                if template == "/api/health":
+                    assert r.status_code == 200
+                    continue
+                assert r.status_code == 401, (method, template, r.status_code)
+                checked += 1
+    assert checked >= 15  # the cars, sessions and jobs routes were all found
 
 
 async def _closed_with(url: str, *messages: bytes | str) -> int | None:
