@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
@@ -76,12 +78,17 @@ def get_session(session_id: str, db: DbDep, recorder: RecorderDep) -> SessionPub
     return _public(_row(db, session_id, deleted_ok=True), recorder)
 
 
-def _reader(db: DbDep, readers: ReadersDep, session_id: str) -> rec.SessionReader:
+@contextmanager
+def _reader(db: DbDep, readers: ReadersDep, session_id: str) -> Iterator[rec.SessionReader]:
+    """The session's reader, leased for this request."""
     row = _row(db, session_id)
-    try:
-        return readers.get(row.path)
-    except rec.RecordingError as exc:
-        raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, f"session {session_id}: {exc}") from exc
+    with ExitStack() as stack:
+        try:
+            reader = stack.enter_context(readers.use(row.path))
+        except rec.RecordingError as exc:
+            detail = f"session {session_id}: {exc}"
+            raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, detail) from exc
+        yield reader
 
 
 @router.get("/{session_id}/frames", response_model=FramePage)
@@ -93,10 +100,10 @@ def list_frames(
     limit: Annotated[int, Query(ge=1, le=10_000)] = 500,
 ) -> FramePage:
     """Telemetry rows of the durable frames [offset, offset+limit)."""
-    r = _reader(db, readers, session_id)
-    n = len(r)
-    indexes = range(offset, min(n, offset + limit))
-    frames = [frame_public(r.record(i, with_jpeg=False), i in r.deleted) for i in indexes]
+    with _reader(db, readers, session_id) as r:
+        n = len(r)
+        indexes = range(offset, min(n, offset + limit))
+        frames = [frame_public(r.record(i, with_jpeg=False), i in r.deleted) for i in indexes]
     return FramePage(session_id=session_id, total=n, offset=offset, frames=frames)
 
 
@@ -109,11 +116,11 @@ def frame_jpeg(
     session_id: str, index: Annotated[int, Path(ge=0)], db: DbDep, readers: ReadersDep
 ) -> Response:
     """One stored frame's JPEG; the index counts from 0 (a negative one would wrap to the last frames)."""
-    r = _reader(db, readers, session_id)
-    try:
-        data = r.jpeg(index)
-    except IndexError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    with _reader(db, readers, session_id) as r:
+        try:
+            data = r.jpeg(index)
+        except IndexError as exc:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
     return Response(data, media_type="image/jpeg")
 
 
