@@ -302,46 +302,57 @@ class CarHub:
             await self._dirty.wait()
             if self.commit_interval_s:
                 await asyncio.sleep(self.commit_interval_s)
-            self._dirty.clear()
-            cars, self._acks = self._acks, set()
-            snapshot = {}
-            now = time.monotonic()
-            wake_in: float | None = None
-            for car_id in cars:
-                link = self.cars.get(car_id)
-                if link is None or not link.ack_pending or link.boot_id not in link.seen:
-                    continue
-                wait = link.acked_at + self.ack_interval_s - now
-                if wait > 0:  # acked very recently: the next ack (cumulative) covers these frames too
-                    self._acks.add(car_id)
-                    wake_in = wait if wake_in is None else min(wake_in, wait)
-                    continue
-                link.ack_pending = False
-                link.acked_at = now
-                snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
-            if wake_in is not None:
-                asyncio.get_running_loop().call_later(wake_in, self._dirty.set)
-            batch = self.recorder.take_dirty()
-            failed: set[str] = set()
-            if batch:
-                done = {a.car_id for a in await self.recorder.commit(batch)}
-                failed = {a.car_id for a in batch} - done
-            # A recording stopped meanwhile is not in the batch: its last frames are durable once it closed.
-            await self.recorder.wait_closed(snapshot)
-            for car_id, (link, boot, seq) in snapshot.items():
-                if car_id in failed:
-                    link.ack_pending = True
-                    self._acks.add(car_id)
-                    continue
-                ack = wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)
-                if not link.send(wire.encode_server_message(ack), droppable=True) and link.connected:
-                    # The car is not reading: retry later rather than grow its queue.
-                    link.ack_pending = True
-                    self._acks.add(car_id)
-                    asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
-            if failed:
-                await asyncio.sleep(0.5)  # a failing disk: retry, do not spin
+            try:
+                await self._commit_once()
+            except Exception:
+                # Never let one bug end the task: every car would then wait for acks forever. Nothing
+                # unsynced is acked on this path; the cars' next frames (cumulative acks) catch up.
+                log.exception("commit loop: unexpected error, retrying")
+                await asyncio.sleep(0.5)
                 self._dirty.set()
+
+    async def _commit_once(self) -> None:
+        """One round of the commit loop."""
+        self._dirty.clear()
+        cars, self._acks = self._acks, set()
+        snapshot = {}
+        now = time.monotonic()
+        wake_in: float | None = None
+        for car_id in cars:
+            link = self.cars.get(car_id)
+            if link is None or not link.ack_pending or link.boot_id not in link.seen:
+                continue
+            wait = link.acked_at + self.ack_interval_s - now
+            if wait > 0:  # acked very recently: the next ack (cumulative) covers these frames too
+                self._acks.add(car_id)
+                wake_in = wait if wake_in is None else min(wake_in, wait)
+                continue
+            link.ack_pending = False
+            link.acked_at = now
+            snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
+        if wake_in is not None:
+            asyncio.get_running_loop().call_later(wake_in, self._dirty.set)
+        batch = self.recorder.take_dirty()
+        failed: set[str] = set()
+        if batch:
+            done = {a.car_id for a in await self.recorder.commit(batch)}
+            failed = {a.car_id for a in batch} - done
+        # A recording stopped meanwhile is not in the batch: its last frames are durable once it closed.
+        await self.recorder.wait_closed(snapshot)
+        for car_id, (link, boot, seq) in snapshot.items():
+            if car_id in failed:
+                link.ack_pending = True
+                self._acks.add(car_id)
+                continue
+            ack = wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)
+            if not link.send(wire.encode_server_message(ack), droppable=True) and link.connected:
+                # The car is not reading: retry later rather than grow its queue.
+                link.ack_pending = True
+                self._acks.add(car_id)
+                asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
+        if failed:
+            await asyncio.sleep(0.5)  # a failing disk: retry, do not spin
+            self._dirty.set()
 
     async def _heartbeat_loop(self) -> None:
         """Heartbeat every connected car; the car's watchdog stops it when these stop."""

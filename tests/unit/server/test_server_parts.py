@@ -15,7 +15,7 @@ from car_agent import wire
 from server import cli
 from server.db import Database
 from server.hub import CarHub
-from server.recorder import Recorder
+from server.recorder import ActiveRecording, Recorder
 from server.viewer import VIEWER_MESSAGE_TYPES, ViewerMessageError, parse_viewer_message
 
 
@@ -159,3 +159,46 @@ def test_no_frame_ack_before_a_stopping_session_is_durable(tmp_path: Path) -> No
     db.close()
     assert acks and acks[-1].seq == 2
     assert not acked_early
+
+
+def test_commit_loop_survives_an_unexpected_error(tmp_path: Path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=1)
+    real_commit = recorder.commit
+    calls = []
+
+    async def commit_failing_once(batch: list[ActiveRecording]) -> list[ActiveRecording]:
+        calls.append(len(batch))
+        if len(calls) == 1:
+            raise RuntimeError("a bug in one round")
+        return await real_commit(batch)
+
+    recorder.commit = commit_failing_once  # type: ignore[method-assign]
+
+    async def run() -> int:
+        hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
+        await hub.start()
+        out: asyncio.Queue[str] = asyncio.Queue()
+
+        async def close(code: int, reason: str) -> None:
+            pass
+
+        link = await hub.connect(_hello("c1", "b1"), out, close)
+        await recorder.start_in_pool("c1", link.state)
+        hub.on_frame(link, _frame(0))
+        seq = -1
+        async with asyncio.timeout(10):
+            while seq < 1:
+                msg = wire.decode_server_message(await out.get())
+                if isinstance(msg, wire.FrameAck):
+                    seq = msg.seq
+                elif len(calls) >= 1:
+                    hub.on_frame(link, _frame(1))  # the car goes on streaming after the failed round
+        await recorder.stop("c1")
+        await hub.stop()
+        return seq
+
+    assert asyncio.run(run()) == 1
+    assert len(calls) >= 2
+    recorder.close()
+    db.close()
