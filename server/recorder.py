@@ -262,12 +262,13 @@ class Recorder:
         for car_id, active in list(self.active.items()):
             if active.session_id == session_id:
                 return await self.stop(car_id)
-        row = self.db.get_session(session_id)
+        loop = asyncio.get_running_loop()
+        row = await loop.run_in_executor(self._pool, self.db.get_session, session_id)  # not on the loop
         if row is None or row.status == DELETED:
             raise SessionMissing(f"no session {session_id}")
         if row.status != RECORDING:
             raise NotRecording(f"session {session_id} is not recording")
-        return await asyncio.get_running_loop().run_in_executor(self._pool, self._close_orphan, row)
+        return await loop.run_in_executor(self._pool, self._close_orphan, row)
 
     def _close_orphan(self, row: SessionRow) -> SessionRow:
         with rec.SessionReader(row.path) as r:
