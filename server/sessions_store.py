@@ -41,7 +41,11 @@ class SessionReaders:
             if entry is None:
                 entry = _Entry(SessionReader(path))
             else:
-                entry.reader.refresh()
+                try:
+                    entry.reader.refresh()
+                except BaseException:
+                    self._drop(entry)  # out of the cache already: do not leak its files
+                    raise
             entry.users += 1
             self._readers[key] = entry
             while len(self._readers) > self.size:
