@@ -140,8 +140,10 @@ async def viewer_endpoint(ws: WebSocket) -> None:
             if msg["type"] == "drive":
                 hub.drive(msg["car_id"], float(msg["steering"]), float(msg["throttle"]))
             else:
-                with contextlib.suppress(CarNotConnected):
+                try:
                     hub.post_command(msg["car_id"], wire.EStop())
+                except CarNotConnected as exc:
+                    viewer.offer_error(f"e-stop not delivered: {exc}")  # the operator must know
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

@@ -184,6 +184,9 @@ def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -
             await viewer.send(json.dumps({"type": "teleport", "car_id": "car-j"}))
             details = await errors(viewer, 3)
             assert "binary" in details[0] and "not JSON" in details[1] and "teleport" in details[2]
+            await viewer.send(json.dumps({"type": "estop", "car_id": "ghost"}))
+            assert "not delivered" in (await errors(viewer, 1))[0]  # an e-stop that went nowhere is said
+            await car.wait_registered()  # the hub may still be registering the car (it resumes first)
             await viewer.send(json.dumps({"type": "estop", "car_id": "car-j"}))
             await car.wait_command("estop")
 
