@@ -59,7 +59,9 @@ class WireCar:
     _heartbeat: asyncio.Event = field(default_factory=asyncio.Event)
 
     async def __aenter__(self) -> WireCar:
+        """Connected and registered by the hub (its first heartbeat came), so REST calls find the car."""
         await self.connect()
+        await self.wait_registered()
         return self
 
     async def __aexit__(self, *exc: object) -> None:
