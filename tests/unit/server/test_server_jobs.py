@@ -123,6 +123,11 @@ def test_start_marks_jobs_a_crash_left_running_as_failed_and_kills_them(tmp_path
         [sys.executable, "-c", "import time; time.sleep(60)", str(job_dir / "progress.jsonl")],
         start_new_session=True,
     )
+    # Until it has exec'd, the child's cmdline is still pytest's: a loaded machine can take a while.
+    deadline = time.monotonic() + 10
+    while str(job_dir).encode() not in Path(f"/proc/{orphan.pid}/cmdline").read_bytes():
+        assert time.monotonic() < deadline, "the orphan process never started"
+        time.sleep(0.01)
     params = json.dumps({"request": TrainJobCreate(session_ids=["s"]).model_dump(), "session_paths": ["/s"]})
     db.add_job(
         JobRow(
