@@ -1,7 +1,8 @@
 """Tokens: one operator token (REST and dashboard) and one token per car, kept in <data_dir>/tokens.json.
 
-Tokens are generated on first use with `secrets.token_urlsafe` and compared in constant time. The file is
-written atomically with mode 0600. A car token only authenticates its own car_id.
+Tokens are generated on first use with `secrets.token_urlsafe` (never starting with "-", which a command line
+would take for a flag) and compared in constant time. The file is written atomically with mode 0600. A car
+token only authenticates its own car_id.
 """
 
 from __future__ import annotations
@@ -21,6 +22,14 @@ TOKENS_FILE = "tokens.json"
 MIN_TOKEN_CHARS = 16
 _WEAK = {"token", "secret", "changeme", "changethis", "password", "drivelab", "operator", "admin", "test"}
 _CAR_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}$")
+
+
+def new_token() -> str:
+    """32 URL-safe characters from 24 random bytes, never starting with '-' (a shell flag to argparse)."""
+    while True:
+        token = secrets.token_urlsafe(24)
+        if not token.startswith("-"):
+            return token
 
 
 class AuthError(Exception):
@@ -49,7 +58,7 @@ class TokenStore:
         data = self._load()
         self.generated = "operator" not in data
         if self.generated:
-            data["operator"] = secrets.token_urlsafe(24)
+            data["operator"] = new_token()
         data.setdefault("cars", {})
         self._data = data
         if self.generated:
@@ -90,7 +99,7 @@ class TokenStore:
         with self._lock:
             cars: dict[str, str] = self._data["cars"]
             if car_id not in cars:
-                cars[car_id] = secrets.token_urlsafe(24)
+                cars[car_id] = new_token()
                 self._save()
                 log.info("generated a token for car %s", car_id)
             return cars[car_id]

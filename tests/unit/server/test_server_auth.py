@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from server import auth
 from server.auth import AuthError, TokenStore
 
 
@@ -27,3 +28,10 @@ def test_invalid_car_ids_get_no_token(tmp_path: Path, car_id: str) -> None:
     with pytest.raises(ValueError, match="invalid car id"):
         store.car_token(car_id)
     assert store.car_ids() == []
+
+
+def test_new_tokens_never_start_with_a_dash(monkeypatch: pytest.MonkeyPatch) -> None:
+    # `drivelab car --token -abc...` would read the token as a flag: such draws are drawn again.
+    draws = iter(["-starts-with-a-dash", "--two", "fine-token"])
+    monkeypatch.setattr(auth.secrets, "token_urlsafe", lambda n: next(draws))
+    assert auth.new_token() == "fine-token"
