@@ -51,11 +51,11 @@ class WireError(ValueError):
 
 
 class MalformedMessage(WireError):
-    close_code = CLOSE_MALFORMED
+    """Not a message of this protocol (bad JSON, bad framing, wrong order): 4400, inherited."""
 
 
 class UnknownMessageType(MalformedMessage):
-    close_code = CLOSE_MALFORMED
+    """A `type` or `kind` this protocol version does not know: 4400, inherited."""
 
 
 class OversizedMessage(WireError):
@@ -67,7 +67,7 @@ class InvalidValue(WireError):
 
 
 class NonFiniteValue(InvalidValue):
-    close_code = CLOSE_INVALID
+    """NaN or infinity where a number is expected: 4422, inherited."""
 
 
 class VersionMismatch(WireError):
