@@ -35,7 +35,7 @@ from websockets.asyncio.client import connect
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from server.car_client import WireCar  # noqa: E402
+from tests.wire_car import WireCar  # noqa: E402
 
 HZ = 20.0
 LATENCY_LIMIT_MS = 50.0

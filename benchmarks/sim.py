@@ -23,9 +23,9 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from car_agent.core import Observation  # noqa: E402
 from car_agent.drive import DelayConfig, DriveLoop  # noqa: E402
-from car_agent.sim import SimConfig, make_sim  # noqa: E402
+from drivelab.core.types import Observation  # noqa: E402
+from drivelab.sim import SimConfig, make_sim  # noqa: E402
 
 HZ = 20.0
 

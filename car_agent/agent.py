@@ -14,39 +14,38 @@ import dataclasses
 import logging
 import threading
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
-from car_agent import __version__, wire
+from car_agent import __version__
 from car_agent.backends.guard import GuardedBackend, GuardError
-from car_agent.core import CarBackend, Clock, Pilot, RealClock
 from car_agent.drive import DelayConfig, DriveLoop, LoopStats, StepRecord
 from car_agent.link import Link, LinkConfig
 from car_agent.pilots.modes import ModePilot, ModePilotError
 from car_agent.pilots.onnx import ModelLoadError, OnnxPilot, load_model_from_url
 from car_agent.pilots.remote import RemoteUserPilot
 from car_agent.spool import FrameStreamer, OutgoingFrame, Spool
+from drivelab.core import wire
+from drivelab.core.errors import DrivelabError
+from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.types import (
+    CarBackend,
+    Clock,
+    GroundTruthEvents,
+    LatencyAware,
+    Pilot,
+    PoseSource,
+    RealClock,
+    Resettable,
+    SpeedSettable,
+)
 
 log = logging.getLogger(__name__)
 
 
-class CommandRefused(ValueError):
+class CommandRefused(DrivelabError, ValueError):
     """A command this car cannot carry out; the ack says why."""
-
-
-@runtime_checkable
-class Resettable(Protocol):
-    """A backend that can put the car back (the simulator: at rest on the centreline, no infraction)."""
-
-    def reset(self) -> None: ...
-
-
-@runtime_checkable
-class SpeedSettable(Protocol):
-    """A teacher whose target speed (or speed cap) the operator may change live (the simulator's)."""
-
-    def set_target_speed(self, speed_m_s: float) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -91,8 +90,6 @@ class CarAgent:
         *,
         teacher: Pilot | None = None,
         label_from_teacher: bool = False,
-        events: Callable[[], Sequence[Any]] | None = None,
-        pose: Callable[[], tuple[float, float, float] | None] | None = None,
         clock: Clock | None = None,
         model_loader: Callable[[wire.LoadModel], OnnxPilot] | None = None,
     ) -> None:
@@ -100,6 +97,7 @@ class CarAgent:
         self.boot_id = uuid.uuid4().hex[:16]
         self.clock = clock or RealClock()
         self.remote = RemoteUserPilot(config.user_timeout_s)
+        pose = backend.pose if isinstance(backend, PoseSource) else None
         self.pilot = ModePilot(
             self.remote, teacher=teacher, label_from_teacher=label_from_teacher, mode=config.mode, pose=pose
         )
@@ -133,9 +131,11 @@ class CarAgent:
         )
         self.recording = False
         self.session_id: str | None = None
-        self._events = events
+        self._events = backend.drain_events if isinstance(backend, GroundTruthEvents) else None
+        self._eseq = 0
         self._model_loader = model_loader or (lambda cmd: load_model_from_url(cmd, link.server, link.token))
         self._loading = threading.Lock()
+        self._eseq_lock = threading.Lock()
         self._arm_on_link = config.armed_at_start
 
     # ---- state ------------------------------------------------------------------------------------------
@@ -180,8 +180,18 @@ class CarAgent:
     def _on_link_state(self, connected: bool) -> None:
         log.debug("link %s", "connected" if connected else "lost")
 
+    def send_event(self, kind: EventKind, source: EventSource = EventSource.CAR, **fields: Any) -> None:
+        """Number an event of this boot (`eseq`) and hand it to the link, which keeps it until acked."""
+        fields.setdefault("time", self.clock.now())
+        self.link.send_event(Event(kind=kind, source=source, eseq=self._next_eseq(), **fields))
+
+    def _next_eseq(self) -> int:
+        with self._eseq_lock:
+            self._eseq += 1
+            return self._eseq
+
     def _on_trip(self, reason: str) -> None:
-        self.link.send(wire.Event(kind="watchdog", source="car", time=self.clock.now(), detail=reason))
+        self.send_event(EventKind.WATCHDOG, detail=reason)
         self.link.send(wire.StateReport(state=self.state()))
 
     # ---- server messages (called on the link thread) ----------------------------------------------------
@@ -224,6 +234,7 @@ class CarAgent:
             self.loop.delay = dataclasses.replace(
                 self.loop.delay, artificial_delay_s=cmd.artificial_delay_ms / 1e3
             )
+            self._tell_teacher_latency()
         elif isinstance(cmd, wire.SetPilotOptions):
             self._set_options(cmd)
         elif isinstance(cmd, wire.Reset):
@@ -244,14 +255,14 @@ class CarAgent:
                 "(the model's frame history was cleared)"
             )
         backend.reset()
-        self.link.send(wire.Event(kind="reset", source="operator", time=self.clock.now()))
+        self.send_event(EventKind.RESET, EventSource.OPERATOR)
 
     def set_teacher_speed(self, speed_m_s: float) -> None:
         """Set the teacher's target speed (m/s), or its cap on a curvature profile; refused if it cannot."""
         teacher = self.pilot.teacher
         if teacher is None:
             raise ModePilotError("teacher_speed_m_s needs the simulator's teacher; this car has none")
-        if not isinstance(teacher, SpeedSettable):
+        if not isinstance(teacher, SpeedSettable):  # a capability of the pilot, not knowledge of it
             raise ModePilotError(f"teacher {teacher.name!r} has no target speed to set")
         teacher.set_target_speed(speed_m_s)  # all or nothing; a ValueError when out of range
 
@@ -280,10 +291,10 @@ class CarAgent:
     def _tell_teacher_latency(self) -> None:
         """A predictive teacher plans for the capture -> apply time; keep it in step with the delay."""
         teacher = self.pilot.teacher
-        if teacher is not None and hasattr(teacher, "latency_s"):
+        if isinstance(teacher, LatencyAware):
             d = self.loop.delay
-            teacher.latency_s = d.artificial_delay_s + (
-                d.nominal_compute_s if d.compute == "nominal" else 0.0
+            teacher.set_latency(
+                d.artificial_delay_s + (d.nominal_compute_s if d.compute == "nominal" else 0.0)
             )
 
     def _start_model_load(self, command_id: str, cmd: wire.LoadModel) -> None:
@@ -309,7 +320,7 @@ class CarAgent:
         self.link.send(wire.Ack(command_id=command_id, ok=error is None, error=error, state=self.state()))
         if error is None:
             log.info("model %s loaded", cmd.model_id)
-            self.link.send(wire.Event(kind="model", source="car", time=self.clock.now(), detail=cmd.model_id))
+            self.send_event(EventKind.MODEL, detail=cmd.model_id)
 
     # ---- the drive loop's sink --------------------------------------------------------------------------
 
@@ -342,10 +353,8 @@ class CarAgent:
     def _forward_events(self) -> None:
         if self._events is None:
             return
-        for ev in self._events():
-            msg = event_from_sim(ev)
-            if msg is not None:
-                self.link.send(msg)
+        for ev in self._events():  # ground truth of the backend: numbered here, kept by the link until acked
+            self.link.send_event(ev.model_copy(update={"eseq": self._next_eseq()}))
 
     # ---- lifecycle --------------------------------------------------------------------------------------
 
@@ -374,27 +383,3 @@ def _finite_or_none(x: float | None) -> float | None:
     if x is None or not (-100.0 <= x <= 100.0):
         return None
     return float(x)
-
-
-def event_from_sim(ev: Any) -> wire.Event | None:
-    """A simulator lap/infraction event (anything with `to_dict()`) as a wire Event; None if unknown."""
-    try:
-        d = ev.to_dict() if hasattr(ev, "to_dict") else dict(ev)
-        kind = d.get("type")
-        if kind not in ("lap", "infraction"):
-            return None
-        x, y = d.get("x"), d.get("y")
-        data = {k: d[k] for k in ("progress", "lateral", "kind", "infractions") if d.get(k) is not None}
-        return wire.Event(
-            kind=kind,
-            source=d.get("source", "sim"),
-            time=d["time"],
-            seq=d.get("seq"),
-            lap=d.get("lap"),
-            lap_time_s=d.get("lap_time"),
-            position=(x, y) if x is not None and y is not None else None,
-            data=data,
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        log.warning("simulator event not forwarded: %s", exc)
-        return None

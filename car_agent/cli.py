@@ -92,11 +92,11 @@ def add_commands(subparsers: Any) -> None:
 def run_car(args: argparse.Namespace) -> int:
     """Build and run the agent until SIGINT/SIGTERM (or --max-frames); returns an exit code."""
     from car_agent.agent import AgentConfig, CarAgent
-    from car_agent.core import CarBackend, Clock, Pilot
     from car_agent.drive import DriveLoopError
     from car_agent.link import LinkConfig, LinkError, car_ws_url
     from car_agent.pilots.modes import ModePilotError
     from car_agent.pilots.onnx import ModelLoadError, load_model_dir
+    from drivelab.core.types import CarBackend, Clock, Pilot
 
     if not args.token:
         print("drivelab car: --token (or $DRIVELAB_CAR_TOKEN) is required", file=sys.stderr)
@@ -109,23 +109,17 @@ def run_car(args: argparse.Namespace) -> int:
     is_sim = args.backend == "sim"
     teacher: Pilot | None = None
     clock: Clock | None = None
-    events = pose = None
     backend: CarBackend
     try:
         if is_sim:
-            from car_agent.sim import SimConfig, SimError, make_sim
+            from drivelab.sim import SimConfig, SimError, make_sim
 
             try:
                 car = make_sim(SimConfig(track=args.track, seed=args.seed), realtime=True, speed=args.speed)
             except (SimError, ValueError) as exc:
                 print(f"drivelab car: simulator: {exc}", file=sys.stderr)
                 return 2
-            backend, clock, teacher, events = car.backend, car.clock, car.teacher, car.drain_events
-            physics = car.sim.car
-
-            def pose() -> tuple[float, float, float]:
-                return (physics.x, physics.y, physics.yaw)
-
+            backend, clock, teacher = car.backend, car.clock, car.teacher
         else:
             from car_agent.backends.donkey import DonkeyError, open_donkey
 
@@ -152,8 +146,6 @@ def run_car(args: argparse.Namespace) -> int:
             ),
             teacher=teacher,
             label_from_teacher=is_sim,
-            events=events,
-            pose=pose,
             clock=clock,
         )
         if args.model:

@@ -28,14 +28,15 @@ from typing import Literal
 
 import numpy as np
 
-from car_agent.core import STOP, CarBackend, Clock, Command, Observation
+from drivelab.core.errors import DrivelabError
+from drivelab.core.types import STOP, CarBackend, Clock, Command, Observation
 
 log = logging.getLogger(__name__)
 
 PilotFn = Callable[[Observation], Command]
 
 
-class DriveLoopError(RuntimeError):
+class DriveLoopError(DrivelabError, RuntimeError):
     """The drive loop could not go on (the backend failed repeatedly); the car has been stopped."""
 
 

@@ -3,7 +3,9 @@
 The link runs its own asyncio loop on a thread, so nothing in it can block the drive loop: other threads
 hand it text messages with `send()` (a bounded queue) and tell it about new spooled frames with
 `notify_frames()`. On every connection it sends a hello, then every frame still in the spool in seq order
-(the server drops duplicates), then new frames as they come; `frame_ack`s release spooled frames.
+(the server drops duplicates), then new frames as they come; `frame_ack`s release spooled frames. Events
+(`send_event`, numbered by `eseq`) are kept likewise until an `event_ack` covers them and sent again after
+a reconnect, so an event the server acknowledged is stored and one it did not is not lost.
 `last_heartbeat` (monotonic seconds, or None) is what the car's watchdog reads; a connection that gets no
 heartbeat for `dead_after_s` is closed and dialled again.
 """
@@ -16,7 +18,7 @@ import logging
 import random
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import quote, urlsplit, urlunsplit
@@ -24,13 +26,15 @@ from urllib.parse import quote, urlsplit, urlunsplit
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
-from car_agent import wire
 from car_agent.spool import Spool
+from drivelab.core import wire
+from drivelab.core.errors import DrivelabError
+from drivelab.core.events import Event
 
 log = logging.getLogger(__name__)
 
 
-class LinkError(RuntimeError):
+class LinkError(DrivelabError, RuntimeError):
     """The link was configured wrongly (bad server URL)."""
 
 
@@ -59,6 +63,7 @@ class LinkConfig:
     ping_interval_s: float = 1.0
     max_in_flight: int = 512  # frames sent but not acknowledged before sending pauses
     max_queued_messages: int = 256
+    max_pending_events: int = 1024  # events kept until acknowledged; the oldest go first when full
 
 
 class ClockEstimator:
@@ -89,6 +94,8 @@ class LinkStats:
     frames_sent: int = 0
     messages_sent: int = 0
     messages_dropped: int = 0
+    events_sent: int = 0
+    events_dropped: int = 0
     bad_messages: int = 0
 
 
@@ -120,6 +127,7 @@ class Link:
         self.last_heartbeat: float | None = None
         self._queue: deque[wire.CarTextMessage] = deque()
         self._queue_lock = threading.Lock()
+        self._events: OrderedDict[int, Event] = OrderedDict()  # eseq -> event, until an event_ack covers it
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self._stopping = threading.Event()
@@ -146,12 +154,40 @@ class Link:
             self._thread.join(timeout)
 
     def flush(self, timeout: float = 1.0) -> bool:
-        """Wait (at most `timeout`) until every spooled frame is acknowledged; False if some remain."""
+        """Wait (at most `timeout`) until every spooled frame and event is acknowledged; False if not."""
         deadline = time.monotonic() + timeout
-        while len(self.spool) and self.connected and time.monotonic() < deadline:
+        while self._unacked() and self.connected and time.monotonic() < deadline:
             self._poke()
             time.sleep(0.01)
-        return len(self.spool) == 0
+        return self._unacked() == 0
+
+    def _unacked(self) -> int:
+        with self._queue_lock:
+            return len(self.spool) + len(self._events)
+
+    def send_event(self, event: Event) -> None:
+        """Keep a numbered event (`eseq` set, increasing) until the server acknowledges it; sent at once,
+        and again after a reconnect if no event_ack covered it."""
+        if event.eseq is None:
+            raise LinkError("an event sent by the car needs its eseq")
+        with self._queue_lock:
+            while len(self._events) >= self.config.max_pending_events:
+                self._events.popitem(last=False)
+                self.stats.events_dropped += 1
+                if self.stats.events_dropped in (1, 10, 100) or self.stats.events_dropped % 1000 == 0:
+                    log.warning("link: %d unacknowledged event(s) dropped", self.stats.events_dropped)
+            self._events[event.eseq] = event
+        self._poke()
+
+    def pending_events(self) -> list[Event]:
+        """Events not acknowledged yet, oldest first."""
+        with self._queue_lock:
+            return list(self._events.values())
+
+    def _ack_events(self, upto: int) -> None:
+        with self._queue_lock:
+            while self._events and next(iter(self._events)) <= upto:
+                self._events.popitem(last=False)
 
     def send(self, msg: wire.CarTextMessage) -> bool:
         """Queue a text message (kept across reconnects); False when the queue was full and it was dropped."""
@@ -282,6 +318,9 @@ class Link:
                 if msg.car_id == self.car_id and msg.boot_id == self.boot_id:
                     self.spool.ack(msg.seq)
                     self._poke()
+            elif isinstance(msg, wire.EventAck):
+                if msg.car_id == self.car_id and msg.boot_id == self.boot_id:
+                    self._ack_events(msg.eseq)
             elif isinstance(msg, wire.Pong):
                 self.clock.add(msg.t, now, msg.server_time)
             else:
@@ -293,6 +332,7 @@ class Link:
     async def _sender(self, ws: ClientConnection) -> None:
         assert self._wake is not None
         sent_upto = self.spool.stats().acked_upto  # replay everything not acknowledged
+        events_upto = 0  # eseq of the last event sent on this connection (every unacked one goes again)
         # Send nothing but the hello until the server has accepted us with a heartbeat: a server that
         # closes at once (overloaded, restarting) would otherwise swallow queued messages.
         await self._beat_seen.wait()
@@ -313,6 +353,10 @@ class Link:
                         self._queue.appendleft(msg)  # not sent: it goes out on the next connection
                     raise
                 self.stats.messages_sent += 1
+            for event in [e for e in self.pending_events() if e.eseq is not None and e.eseq > events_upto]:
+                await ws.send(wire.encode_car_message(event))
+                events_upto = event.eseq or events_upto
+                self.stats.events_sent += 1
             acked = self.spool.stats().acked_upto
             room = self.config.max_in_flight - max(0, sent_upto - acked)
             batch = self.spool.after(max(sent_upto, acked), limit=min(64, room)) if room > 0 else []

@@ -22,12 +22,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from car_agent import wire
+from drivelab.core import wire
+from drivelab.core.errors import DrivelabError
 
 log = logging.getLogger(__name__)
 
 
-class SpoolError(ValueError):
+class SpoolError(DrivelabError, ValueError):
     """A frame that cannot be spooled (out of order, or larger than the whole spool)."""
 
 

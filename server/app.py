@@ -8,9 +8,11 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from drivelab.core.errors import DrivelabError
 from server.api.routes import cars, health, jobs, sessions
 from server.auth import TokenStore, is_weak
 from server.car_socket import car_endpoint
@@ -25,7 +27,7 @@ from server.viewer import viewer_endpoint
 log = logging.getLogger(__name__)
 
 
-class UnsafeExposureError(RuntimeError):
+class UnsafeExposureError(DrivelabError, RuntimeError):
     """Refusing to listen beyond loopback with a guessable operator token."""
 
 
@@ -45,6 +47,14 @@ def check_exposure(settings: ServerSettings, tokens: TokenStore) -> list[str]:
     if tokens.overridden:
         warnings.append("the operator token comes from settings, not the generated one: keep it secret")
     return warnings
+
+
+async def _drivelab_error(request: Request, exc: Exception) -> JSONResponse:
+    """Every DrivelabError a route lets through answers its own http_status, in FastAPI's error shape."""
+    status = exc.http_status if isinstance(exc, DrivelabError) else 500
+    if status >= 500:
+        log.error("%s %s: %s: %s", request.method, request.url.path, type(exc).__name__, exc)
+    return JSONResponse({"detail": str(exc)}, status_code=status)
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -103,6 +113,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         "dashboards to /ws/viewer?token=<operator token>.",
         lifespan=lifespan,
     )
+    app.add_exception_handler(DrivelabError, _drivelab_error)
     app.include_router(health.router)
     app.include_router(cars.router)
     app.include_router(sessions.router)

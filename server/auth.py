@@ -16,6 +16,10 @@ import secrets
 import threading
 from pathlib import Path
 
+from drivelab.core.errors import AuthError, DrivelabError
+
+__all__ = ["AuthError", "TokenFileError", "TokenStore"]
+
 log = logging.getLogger(__name__)
 
 TOKENS_FILE = "tokens.json"
@@ -32,11 +36,7 @@ def new_token() -> str:
             return token
 
 
-class AuthError(Exception):
-    """A missing or wrong token."""
-
-
-class TokenFileError(Exception):
+class TokenFileError(DrivelabError):
     """tokens.json exists but cannot be used."""
 
 

@@ -1,7 +1,7 @@
 """The car websocket `/ws/car?token=<car token>`: hello, then frames/acks/events; bad input closes the link.
 
-Every message goes through car_agent.wire; a WireError closes this car's socket with the error's close code
-and a log line, and nothing else is affected.
+Every message goes through drivelab.core.wire; a WireError closes this car's socket with the error's close
+code and a log line, and nothing else is affected.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import time
 
 from fastapi import WebSocket, WebSocketDisconnect
 
-from car_agent import wire
+from drivelab.core import wire
 from server.auth import AuthError
 from server.hub import CarHub, CarLink
 
@@ -63,11 +63,11 @@ async def car_endpoint(ws: WebSocket) -> None:
         if not isinstance(hello, wire.Hello):
             raise wire.MalformedMessage("the first message must be hello")
         if hello.car_id != token_car:
-            raise wire.AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
+            raise AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
         link = await hub.connect(hello, out, lambda code, reason: ws.close(code, reason))
         sender = asyncio.create_task(_sender(ws, out))
         await _serve(ws, hub, link)
-    except wire.WireError as exc:
+    except (wire.WireError, AuthError) as exc:
         who = link.car_id if link else token_car
         log.warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
         with contextlib.suppress(Exception):
@@ -105,8 +105,6 @@ async def _serve(ws: WebSocket, hub: CarHub, link: CarLink) -> None:
         elif isinstance(msg, wire.ClockReport):
             link.clock_offset_s = msg.clock_offset_s
         elif isinstance(msg, wire.Event):
-            facts = {"lap": msg.lap, "lap_time_s": msg.lap_time_s, "seq": msg.seq, "position": msg.position}
-            shown = " ".join(f"{k}={v}" for k, v in facts.items() if v is not None)
-            log.info("car %s event %s (%s) %s %s", link.car_id, msg.kind, msg.source, shown, msg.detail)
+            hub.on_event(link, msg)
         elif isinstance(msg, wire.Hello):
             raise wire.MalformedMessage("hello may only be sent once per connection")

@@ -20,7 +20,7 @@ class Base(DeclarativeBase):
 
 
 class SessionRow(Base):
-    """One recording session's metadata; the frames live in the session folder (car_agent.recording)."""
+    """One recording session's metadata; the frames live in the session folder (drivelab.core.recording)."""
 
     __tablename__ = "sessions"
 

@@ -17,7 +17,9 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
-from car_agent import wire
+from drivelab.core import wire
+from drivelab.core.errors import ConflictError, DrivelabError
+from drivelab.core.events import Event, EventKind, EventSource
 from server.live import LiveFrame, ViewerSink
 from server.recorder import Recorder
 
@@ -29,13 +31,32 @@ MAX_CAR_QUEUE = 256
 CARS_COALESCE_S = 0.1  # car-list changes (connects, acks with new state) batch into one viewer message
 CLOSE_REPLACED = 4409  # another connection of the same car_id took over
 
+# Operator commands that become session events once the car has carried them out. A reset, a model load
+# and a watchdog trip are reported by the car itself; recording on/off is the session's own start and end.
+COMMAND_EVENTS: dict[str, EventKind] = {
+    "set_mode": EventKind.MODE,
+    "set_throttle": EventKind.THROTTLE,
+    "set_trim": EventKind.TRIM,
+    "set_delay": EventKind.DELAY,
+    "set_pilot_options": EventKind.PILOT_OPTIONS,
+    "estop": EventKind.ESTOP,
+    "arm": EventKind.ARM,
+}
 
-class HubError(Exception):
+
+def describe_event(event: Event) -> str:
+    """One log line's worth of an event: kind, source, and the facts it has."""
+    facts = {"lap": event.lap, "lap_time_s": event.lap_time_s, "seq": event.seq, "position": event.position}
+    shown = " ".join(f"{k}={v}" for k, v in facts.items() if v is not None)
+    return f"{event.kind} ({event.source}) {shown} {event.detail}".strip()
+
+
+class HubError(DrivelabError):
     """Base of hub errors."""
 
 
-class CarNotConnected(HubError):
-    pass
+class CarNotConnected(HubError, ConflictError):
+    """The car is not connected (now)."""
 
 
 @dataclass
@@ -55,6 +76,7 @@ class CarLink:
     latency_ms: float | None = None
     latest: LiveFrame | None = None
     seen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest seq received
+    eseen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest event eseq received
     ack_pending: bool = False
     acked_at: float = 0.0  # time.monotonic() of the last frame_ack sent
     out: asyncio.Queue[str] | None = None
@@ -129,7 +151,7 @@ class CarHub:
         """Register a car that said hello; replaces (closes) an older link of the same car."""
         # A session left recording by a crash continues; reopening scans its files, so not on the loop. Done
         # before the link shows as connected, so a REST start cannot race the resume.
-        await self.recorder.resume_in_pool(hello.car_id)
+        await self.recorder.resume(hello.car_id)
         link = self.cars.get(hello.car_id)
         if link is not None and link.connected and link.close is not None:
             log.warning("car %s: new connection replaces the old one", hello.car_id)
@@ -205,6 +227,40 @@ class CarHub:
             link.fps = link._fps_count / span if link._fps_window else 0.0
             link._fps_window, link._fps_count = now, 0
 
+    def on_event(self, link: CarLink, event: Event) -> None:
+        """An event from a car: dedup by (car, boot, eseq), store it in the car's session, publish it to
+        viewers, and acknowledge it once durable (at once when the car is not recording: nowhere to store)."""
+        if event.eseq is None:
+            raise wire.InvalidValue("event: a car's event needs its eseq (its number within the boot)")
+        boot = link.boot_id
+        link.last_seen = time.time()
+        if event.eseq > link.eseen.get(boot, 0):
+            link.eseen[boot] = event.eseq
+            active = self.recorder.active.get(link.car_id)
+            stored = active is not None and self.recorder.append_event(active, event, boot)
+            if active is None or stored:
+                self._publish_event(link.car_id, event)
+            log.info("car %s event %s", link.car_id, describe_event(event))
+        link.ack_pending = True
+        self._acks.add(link.car_id)
+        self._dirty.set()
+
+    def _publish_event(self, car_id: str, event: Event) -> None:
+        for v in self.viewers:
+            v.offer_event(car_id, event)
+
+    def record_event(self, car_id: str, event: Event) -> None:
+        """A server-made event (an operator's command, a mark) about a car: into its session if recording,
+        and to the viewers. Its car-clock time is estimated from the car's clock offset."""
+        link = self.cars.get(car_id)
+        if event.time is None and link is not None:
+            event = event.model_copy(update={"time": time.time() - link.clock_offset_s})
+        active = self.recorder.active.get(car_id)
+        if active is not None:
+            self.recorder.append_event(active, event, None)
+            self._dirty.set()
+        self._publish_event(car_id, event)
+
     def on_ack(self, link: CarLink, ack: wire.Ack) -> None:
         fut = link.pending.pop(ack.command_id, None)
         if ack.state is not None:
@@ -233,8 +289,17 @@ class CarHub:
         cid = self._new_command_id()
         fut: asyncio.Future[wire.Ack] = asyncio.get_running_loop().create_future()
         link.pending[cid] = fut
+        fut.add_done_callback(lambda f: self._command_done(car_id, command, f))
         link.send(wire.encode_server_message(wire.CommandMessage(id=cid, command=command)))
         return cid, fut
+
+    def _command_done(self, car_id: str, command: wire.AnyCommand, fut: asyncio.Future[wire.Ack]) -> None:
+        """An operator command the car carried out becomes an event of its session (COMMAND_EVENTS)."""
+        kind = COMMAND_EVENTS.get(command.kind)
+        if kind is None or fut.cancelled() or not fut.result().ok:
+            return
+        data = command.model_dump(mode="json", exclude={"kind"}, exclude_none=True)
+        self.record_event(car_id, Event(kind=kind, source=EventSource.OPERATOR, data=data))
 
     async def command(
         self, car_id: str, command: wire.AnyCommand, timeout_s: float | None = None
@@ -320,7 +385,8 @@ class CarHub:
         wake_in: float | None = None
         for car_id in cars:
             link = self.cars.get(car_id)
-            if link is None or not link.ack_pending or link.boot_id not in link.seen:
+            boot = link.boot_id if link is not None else ""
+            if link is None or not link.ack_pending or (boot not in link.seen and boot not in link.eseen):
                 continue
             wait = link.acked_at + self.ack_interval_s - now
             if wait > 0:  # acked very recently: the next ack (cumulative) covers these frames too
@@ -329,7 +395,7 @@ class CarHub:
                 continue
             link.ack_pending = False
             link.acked_at = now
-            snapshot[car_id] = (link, link.boot_id, link.seen[link.boot_id])
+            snapshot[car_id] = (link, boot, link.seen.get(boot), link.eseen.get(boot))
         if wake_in is not None:
             asyncio.get_running_loop().call_later(wake_in, self._dirty.set)
         batch = self.recorder.take_dirty()
@@ -339,13 +405,18 @@ class CarHub:
             failed = {a.car_id for a in batch} - done
         # A recording stopped meanwhile is not in the batch: its last frames are durable once it closed.
         await self.recorder.wait_closed(snapshot)
-        for car_id, (link, boot, seq) in snapshot.items():
+        for car_id, (link, boot, seq, eseq) in snapshot.items():
             if car_id in failed:
                 link.ack_pending = True
                 self._acks.add(car_id)
                 continue
-            ack = wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq)
-            if not link.send(wire.encode_server_message(ack), droppable=True) and link.connected:
+            acks: list[wire.ServerMessage] = []
+            if seq is not None:
+                acks.append(wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq))
+            if eseq is not None:
+                acks.append(wire.EventAck(car_id=car_id, boot_id=boot, eseq=eseq))
+            sent = [link.send(wire.encode_server_message(a), droppable=True) for a in acks]
+            if not all(sent) and link.connected:
                 # The car is not reading: retry later rather than grow its queue.
                 link.ack_pending = True
                 self._acks.add(car_id)

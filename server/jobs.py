@@ -3,7 +3,7 @@
 Each job runs as its own process group (`start_new_session`), so cancel terminates the trainer and any
 child it started; a waiter thread per running job records the outcome in the jobs table. The server
 never imports the trainer: progress comes from the trainer's `--progress-jsonl` file and the result
-from the run folder, checked with `car_agent.artifact.read_artifact` (standard library only).
+from the run folder, checked with `drivelab.core.artifact.read_artifact` (standard library only).
 
 Exceptions:
     JobError
@@ -27,7 +27,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from car_agent.artifact import ArtifactError, read_artifact
+from drivelab.core.artifact import ArtifactError, read_artifact
+from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
 from server.db import Database, JobRow
 from server.models import JobLog, JobPublic, JobResult, TrainJobCreate
 from server.training_job import (
@@ -47,15 +48,15 @@ RESTARTED = "server restarted while the job was running"
 STOPPED = "server stopped while the job was running"
 
 
-class JobError(Exception):
+class JobError(DrivelabError):
     """A job request that cannot be served."""
 
 
-class JobNotFound(JobError):
+class JobNotFound(JobError, NotFoundError):
     """No job with that id."""
 
 
-class JobNotActive(JobError):
+class JobNotActive(JobError, ConflictError):
     """The job has already finished."""
 
 

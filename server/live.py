@@ -6,7 +6,8 @@ import json
 import time
 from typing import Any, Protocol
 
-from car_agent import wire
+from drivelab.core import wire
+from drivelab.core.events import Event
 
 
 class LiveFrame:
@@ -59,3 +60,4 @@ class ViewerSink(Protocol):
 
     def offer_frame(self, frame: LiveFrame) -> None: ...
     def offer_cars(self, message: str) -> None: ...
+    def offer_event(self, car_id: str, event: Event) -> None: ...

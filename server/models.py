@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from car_agent.recording import FrameRecord
-from car_agent.wire import Ident
+from drivelab.core.events import Range, StoredEvent
+from drivelab.core.recording import FrameRecord, StoredFrame
+from drivelab.core.wire import Ident
 from server.db import SessionRow
 
 if TYPE_CHECKING:
@@ -124,24 +124,10 @@ class SessionPublic(BaseModel):
         )
 
 
-class FramePublic(BaseModel):
-    """Telemetry of one stored frame (the JPEG is at /api/sessions/{id}/frames/{index}.jpg)."""
+class FramePublic(StoredFrame):
+    """A stored frame's telemetry exactly as stored (the JPEG is at /api/sessions/{id}/frames/{index}.jpg)."""
 
     index: int
-    segment: str
-    seq: int
-    capture_time: float
-    wall_time: float
-    steering: float
-    throttle: float
-    pilot_steering: float | None
-    pilot_throttle: float | None
-    label: float | None
-    mode: str
-    compute_ms: float | None
-    latency_ms: float | None
-    speed: float | None
-    pose: tuple[float, float, float] | None
     deleted: bool
 
 
@@ -153,10 +139,22 @@ class FramePage(BaseModel):
 
 
 class FrameMarks(BaseModel):
-    """Frame indexes to mark deleted or restore."""
+    """Frames to mark deleted or restore: indexes, [start, stop) index ranges, or both."""
 
     model_config = ConfigDict(extra="forbid")
-    indexes: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=1_000_000)]
+    indexes: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=1_000_000)] = []
+    ranges: Annotated[list[Range], Field(max_length=100_000)] = []
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> FrameMarks:
+        if not self.indexes and not self.ranges:
+            raise ValueError("give indexes or ranges (or both)")
+        if any(b <= a for a, b in self.ranges):
+            raise ValueError("a range is [start, stop) with stop > start")
+        return self
+
+    def all_indexes(self) -> list[int]:
+        return [*self.indexes, *(i for a, b in self.ranges for i in range(a, b))]
 
 
 class FrameMarksPublic(BaseModel):
@@ -164,10 +162,22 @@ class FrameMarksPublic(BaseModel):
     deleted: list[int]
 
 
+class EventPublic(StoredEvent):
+    """A stored event and its position in the session's event stream."""
+
+    index: int
+
+
+class EventPage(BaseModel):
+    session_id: str
+    total: int  # events matching the filter
+    offset: int
+    events: list[EventPublic]
+
+
 def frame_public(record: FrameRecord, deleted: bool) -> FramePublic:
-    """The REST view of a stored frame: its telemetry, without the JPEG."""
-    fields = {f.name: getattr(record, f.name) for f in dataclasses.fields(record) if f.name != "jpeg"}
-    return FramePublic(**fields, deleted=deleted)
+    """The REST view of a stored frame: its stored fields, without the JPEG."""
+    return FramePublic(**record.model_dump(exclude={"jpeg"}), deleted=deleted)
 
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]

@@ -3,7 +3,7 @@
 Frames are appended on the event loop (memory only); a commit task runs `sync()` for every writer with new
 frames in a small thread pool, then calls back with the cars whose frames are now durable so the hub can
 send each one `frame_ack`. Session metadata goes to the database; the frames stay in the session folder
-(format: car_agent.recording).
+(format: drivelab.core.recording).
 """
 
 from __future__ import annotations
@@ -12,15 +12,16 @@ import asyncio
 import logging
 import os
 import secrets
-import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from car_agent import recording as rec
-from car_agent.wire import CarState, FrameHeader
+from drivelab.core import recording as rec
+from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
+from drivelab.core.events import Event
+from drivelab.core.wire import CarState, FrameHeader
 from server.db import DELETED, RECORDING, STOPPED, Database, SessionRow
 
 log = logging.getLogger(__name__)
@@ -28,23 +29,23 @@ log = logging.getLogger(__name__)
 PROGRESS_INTERVAL_S = 2.0  # how often frame counts of live sessions reach the database
 
 
-class RecorderError(Exception):
+class RecorderError(DrivelabError):
     """Base of recording-service errors."""
 
 
-class AlreadyRecording(RecorderError):
-    pass
+class AlreadyRecording(RecorderError, ConflictError):
+    """The car already has a session recording."""
 
 
-class NotRecording(RecorderError):
-    pass
+class NotRecording(RecorderError, ConflictError):
+    """The car (or session) is not recording."""
 
 
-class SessionMissing(RecorderError):
-    pass
+class SessionMissing(RecorderError, NotFoundError):
+    """No such session (or it is deleted)."""
 
 
-class SessionBusy(RecorderError):
+class SessionBusy(RecorderError, ConflictError):
     """The session is still recording (stop it first)."""
 
 
@@ -93,7 +94,6 @@ class Recorder:
         trash_dir.mkdir(parents=True, exist_ok=True)
         self.active: dict[str, ActiveRecording] = {}  # by car_id
         self._threads = sync_threads
-        self._start_lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=sync_threads, thread_name_prefix="recorder-sync")
         self._dirty: set[str] = set()
         self._opening: set[str] = set()  # cars whose start or resume is in the pool
@@ -103,19 +103,10 @@ class Recorder:
     # ---- lifecycle ----------------------------------------------------------------------------------
 
     # self.active is changed only on the event loop's thread (the commit task iterates it); the blocking
-    # part of start and resume (files, fsync, database) runs in the pool through start_in_pool/resume_in_pool.
+    # part of start and resume (files, fsync, database) runs in the pool.
 
-    def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
-        """Open a new session for car_id, blocking; raises AlreadyRecording. Call on the loop's thread."""
-        with self._start_lock:
-            if car_id in self.active:
-                raise AlreadyRecording(f"car {car_id} is already recording {self.active[car_id].session_id}")
-            row, active = self._create(car_id, state, source)
-            self.active[car_id] = active
-            return row
-
-    async def start_in_pool(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
-        """start() with the files and the database in the pool; raises AlreadyRecording."""
+    async def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+        """Open a new session for car_id (files and database in the pool); raises AlreadyRecording."""
         if car_id in self.active or car_id in self._opening:
             raise AlreadyRecording(f"car {car_id} is already recording")
         self._opening.add(car_id)
@@ -158,17 +149,10 @@ class Recorder:
         log.info("car %s: recording session %s", car_id, session_id)
         return row, ActiveRecording(session_id, car_id, writer)
 
-    def resume(self, car_id: str) -> ActiveRecording | None:
-        """Reopen a session the database still marks recording (server restarted mid-session), blocking."""
-        if car_id in self.active:
-            return self.active[car_id]
-        active = self._reopen(car_id)
-        if active is not None:
-            self.active[car_id] = active
-        return active
+    async def resume(self, car_id: str) -> ActiveRecording | None:
+        """Reopen a session the database still marks recording (server restarted mid-session).
 
-    async def resume_in_pool(self, car_id: str) -> ActiveRecording | None:
-        """resume() with the scan of the session's files in the pool."""
+        The scan of the session's files runs in the pool."""
         if car_id in self.active or car_id in self._opening:
             return self.active.get(car_id)
         self._opening.add(car_id)
@@ -199,27 +183,37 @@ class Recorder:
         self, active: ActiveRecording, boot_id: str, h: FrameHeader, jpeg: bytes, offset: float
     ) -> None:
         """Buffer one frame of a recording car (durable at the next commit)."""
-        active.writer.append(
-            segment=boot_id,
-            seq=h.seq,
-            capture_time=h.capture_time,
-            wall_time=h.capture_time + offset,
-            steering=h.steering,
-            throttle=h.throttle,
-            mode=h.mode,
-            jpeg=jpeg,
-            pilot_steering=h.pilot_steering,
-            pilot_throttle=h.pilot_throttle,
-            label=h.label,
-            compute_ms=h.compute_ms,
-            speed=h.speed,
-            pose=h.pose,
-            latency_ms=h.latency_ms,
-        )
+        active.writer.append(h, jpeg, segment=boot_id, wall_time=h.capture_time + offset)
         if active.first_capture is None:
             active.first_capture = h.capture_time
         active.last_capture = h.capture_time
         self._dirty.add(active.car_id)
+
+    def append_event(self, active: ActiveRecording, event: Event, segment: str | None) -> bool:
+        """Buffer an event of a recording (durable at the next commit); False for a car's resend."""
+        stored = active.writer.append_event(event, wall_time=time.time(), segment=segment)
+        self._dirty.add(active.car_id)
+        return stored
+
+    async def add_events(self, row: SessionRow, events: Sequence[Event]) -> None:
+        """Store server-made events (marks, notes) in a session durably before returning, recording or not."""
+        loop = asyncio.get_running_loop()
+        active = next((a for a in self.active.values() if a.session_id == row.id), None)
+        rest = list(events)
+        if active is not None:
+            try:
+                while rest:
+                    active.writer.append_event(rest[0], wall_time=time.time())
+                    rest.pop(0)
+                await loop.run_in_executor(self._pool, active.writer.sync)
+            except rec.WriterClosedError:
+                pass  # stopped meanwhile: what was buffered is durable (close syncs); the rest goes below
+            if not rest:
+                return
+        await self.wait_closed([row.car_id])  # a stop in progress closes the writer first
+        await loop.run_in_executor(
+            self._pool, lambda: rec.append_events(row.path, events, wall_time=time.time())
+        )
 
     async def stop(self, car_id: str) -> SessionRow:
         """Commit and close the car's session; raises NotRecording."""

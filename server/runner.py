@@ -11,7 +11,7 @@ from typing import Any
 
 import uvicorn
 
-from car_agent import wire
+from drivelab.core import wire
 from server.app import create_app
 from server.settings import ServerSettings
 

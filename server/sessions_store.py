@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from car_agent.recording import SessionReader
+from drivelab.core.recording import SessionReader
 
 
 @dataclass

@@ -19,7 +19,9 @@ from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
 
-from car_agent import wire
+from drivelab.core import wire
+from drivelab.core.errors import DrivelabError
+from drivelab.core.events import Event, event_json
 from server.auth import AuthError
 from server.hub import CarHub, CarNotConnected
 from server.live import LiveFrame
@@ -27,14 +29,15 @@ from server.live import LiveFrame
 log = logging.getLogger(__name__)
 
 # The one list of viewer message types; web/js mirrors it and a test fails if the two drift.
-VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame", "error")
+VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame", "event", "error")
 VIEWER_CLIENT_TYPES: tuple[str, ...] = ("drive", "estop")
 VIEWER_MESSAGE_TYPES: tuple[str, ...] = VIEWER_SERVER_TYPES + VIEWER_CLIENT_TYPES
 MAX_VIEWER_MESSAGE = 4096
 MAX_PENDING_ERRORS = 8
+MAX_PENDING_EVENTS = 256
 
 
-class ViewerMessageError(ValueError):
+class ViewerMessageError(DrivelabError, ValueError):
     """A browser message that cannot be accepted."""
 
 
@@ -46,6 +49,7 @@ class Viewer:
         self._frames: dict[str, LiveFrame] = {}
         self._cars: str | None = None
         self._errors: list[str] = []
+        self._events: list[str] = []
         self._wake = asyncio.Event()
         self._telemetry_period = 1.0 / telemetry_hz
         self._telemetry_sent: dict[str, float] = {}
@@ -62,6 +66,12 @@ class Viewer:
         self._cars = message
         self._wake.set()
 
+    def offer_event(self, car_id: str, event: Event) -> None:
+        """Queue a session event for the browser (the last few hundred: a flood must not grow memory)."""
+        if len(self._events) < MAX_PENDING_EVENTS:
+            self._events.append(json.dumps({"type": "event", "car_id": car_id, "event": event_json(event)}))
+            self._wake.set()
+
     def offer_error(self, detail: str) -> None:
         """Tell the browser why its message was refused (the last few only: a buggy page may flood)."""
         if len(self._errors) < MAX_PENDING_ERRORS:
@@ -77,6 +87,8 @@ class Viewer:
                 await self.ws.send_text(msg)
             while self._errors:
                 await self.ws.send_text(self._errors.pop(0))
+            while self._events:
+                await self.ws.send_text(self._events.pop(0))
             while self._frames:
                 car_id = next(iter(self._frames))
                 frame = self._frames.pop(car_id)

@@ -141,7 +141,7 @@ def _ood(args: argparse.Namespace) -> int:
 
 
 def _tub_import(args: argparse.Namespace) -> int:
-    from car_agent.recording import RecordingError
+    from drivelab.core.recording import RecordingError
     from trainer.errors import TrainerError
     from trainer.tub_session import import_tub
 
@@ -159,7 +159,7 @@ def _tub_import(args: argparse.Namespace) -> int:
 
 
 def _tub_export(args: argparse.Namespace) -> int:
-    from car_agent.recording import RecordingError
+    from drivelab.core.recording import RecordingError
     from trainer.errors import TrainerError
     from trainer.tub_session import export_session
 

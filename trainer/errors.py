@@ -2,20 +2,23 @@
 
 Errors::
 
-    TrainerError
-    ├── TubError            a Donkey tub that is missing, corrupt or partial
-    ├── SourceError         a recording that cannot be opened as training data
-    ├── DatasetError        a dataset that cannot be built (no samples, bad crop, unknown frames, ...)
-    ├── SplitError          a split that cannot be made (too few samples for the folds, bad fraction, ...)
-    ├── ModelError          an architecture that cannot be built for the given input shape
-    ├── ArtifactError       a run folder or card.json that does not satisfy the model artifact contract
-    └── EvaluationError     runs or data that cannot be evaluated together
+    drivelab.core.errors.DrivelabError
+    └── TrainerError
+        ├── TubError            a Donkey tub that is missing, corrupt or partial
+        ├── SourceError         a recording that cannot be opened as training data
+        ├── DatasetError        a dataset that cannot be built (no samples, bad crop, unknown frames, ...)
+        ├── SplitError          a split that cannot be made (too few samples for the folds, bad fraction)
+        ├── ModelError          an architecture that cannot be built for the given input shape
+        ├── RunError            a run folder that cannot be written, or whose model does not match its card
+        └── EvaluationError     runs or data that cannot be evaluated together
 """
 
 from __future__ import annotations
 
+from drivelab.core.errors import DrivelabError
 
-class TrainerError(Exception):
+
+class TrainerError(DrivelabError):
     """Base of every trainer error."""
 
 
@@ -39,8 +42,8 @@ class ModelError(TrainerError):
     """An architecture that cannot be built for the requested input."""
 
 
-class ArtifactError(TrainerError):
-    """A run folder or card.json that breaks the model artifact contract."""
+class RunError(TrainerError):
+    """A run folder that cannot be written, or a model that breaks the artifact contract."""
 
 
 class EvaluationError(TrainerError):

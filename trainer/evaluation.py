@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from car_agent.artifact import CARD_FILE
+from drivelab.core.artifact import CARD_FILE
 from trainer.datasets import DatasetConfig, FrameDataset, build_dataset
 from trainer.errors import EvaluationError
 from trainer.models import Conv3DNet

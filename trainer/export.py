@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from trainer.errors import ArtifactError
+from trainer.errors import RunError
 
 OPSET = 17
 INPUT_NAME = "image"
@@ -49,7 +49,7 @@ def onnx_session(path: str | Path, threads: int = 1) -> object:
 
 
 def onnx_max_difference(path: str | Path, model: nn.Module, inputs: torch.Tensor) -> float:
-    """Largest |onnxruntime - PyTorch fp32| over `inputs` (B, ...); raises ArtifactError above 1e-4."""
+    """Largest |onnxruntime - PyTorch fp32| over `inputs` (B, ...); raises RunError above 1e-4."""
     m = copy.deepcopy(model).to("cpu", memory_format=torch.contiguous_format).float().eval()  # type: ignore[call-overload]
     with torch.no_grad():
         want = m(inputs.float()).numpy()
@@ -57,5 +57,5 @@ def onnx_max_difference(path: str | Path, model: nn.Module, inputs: torch.Tensor
     got = sess.run([OUTPUT_NAME], {INPUT_NAME: inputs.float().numpy()})[0]  # type: ignore[attr-defined]
     diff = float(np.max(np.abs(got - want))) if len(want) else 0.0
     if not diff <= MATCH_TOLERANCE:
-        raise ArtifactError(f"{path}: onnxruntime differs from PyTorch by {diff:.2e} (> {MATCH_TOLERANCE})")
+        raise RunError(f"{path}: onnxruntime differs from PyTorch by {diff:.2e} (> {MATCH_TOLERANCE})")
     return diff

@@ -1,6 +1,6 @@
 """A training run end to end: sources -> dataset -> split -> model -> training -> run folder.
 
-A run folder is a model artifact (``card.json`` and ``model.onnx``, written through `car_agent.artifact`)
+A run folder is a model artifact (``card.json`` and ``model.onnx``, written through `drivelab.core.artifact`)
 plus ``weights.pt`` (architecture, input shape and the best state dict); ``model.onnx`` is checked
 against PyTorch within 1e-4 before the card is written. `train_run` can also append machine-readable
 progress lines to a JSONL file, one JSON object per line with an ``event`` of ``start``, ``epoch``,
@@ -20,10 +20,10 @@ from typing import IO, Any
 import torch
 from torch import nn
 
-from car_agent import artifact
-from car_agent.artifact import CARD_FILE, CARD_FORMAT, ONNX_FILE, read_artifact, sha256_file, write_card
+from drivelab.core import artifact
+from drivelab.core.artifact import CARD_FILE, CARD_FORMAT, ONNX_FILE, read_artifact, sha256_file, write_card
 from trainer.datasets import DatasetConfig, FrameDataset, build_dataset
-from trainer.errors import ArtifactError, TrainerError
+from trainer.errors import RunError, TrainerError
 from trainer.export import INPUT_NAME, OUTPUT_NAME, export_onnx, onnx_max_difference
 from trainer.models import build_model, count_parameters
 from trainer.sources import LabelField, RecordSet, open_source
@@ -132,7 +132,7 @@ def train_run(
     """Train one model into `run_dir` (created; must not hold a card); returns the card."""
     out = Path(run_dir)
     if (out / CARD_FILE).exists():
-        raise ArtifactError(f"{out} already holds a run")
+        raise RunError(f"{out} already holds a run")
     log = ProgressLog(progress_jsonl)
     opened = sources is None
     srcs = list(open_sources(spec) if sources is None else sources)
@@ -249,7 +249,7 @@ def _finish_run(
     try:
         write_card(out, card)
     except artifact.ArtifactError as exc:  # a card this module built must satisfy the contract
-        raise ArtifactError(f"{out}: {exc}") from exc
+        raise RunError(f"{out}: {exc}") from exc
     _plot_curves(out / "curves.png", curves)
     return card
 
@@ -265,10 +265,10 @@ def load_run(run_dir: str | Path) -> tuple[dict[str, Any], nn.Module]:
     try:
         card = read_artifact(run_dir).card.raw
     except artifact.ArtifactError as exc:
-        raise ArtifactError(str(exc)) from exc
+        raise RunError(str(exc)) from exc
     wpath = Path(run_dir) / WEIGHTS_FILE
     if sha256_file(wpath) != card.get("weights", {}).get("sha256"):
-        raise ArtifactError(f"{wpath} does not match the sha256 in card.json")
+        raise RunError(f"{wpath} does not match the sha256 in card.json")
     weights = torch.load(wpath, map_location="cpu", weights_only=True)
     model = build_model(weights["architecture"], tuple(weights["input_shape"]))
     model.load_state_dict(weights["state_dict"])

@@ -2,7 +2,7 @@
 
 Every source becomes a `RecordSet`: telemetry columns (segment, seq, capture time, steering label,
 throttle, deleted mark) plus lazy access to each frame's JPEG. Datasets are built on RecordSets only,
-so they never parse a file format themselves (sessions go through `car_agent.recording`).
+so they never parse a file format themselves (sessions go through `drivelab.core.recording`).
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def open_tub(path: str | Path) -> RecordSet:
 
 def open_session(path: str | Path, label_field: LabelField = "steering") -> RecordSet:
     """A recorded session as a RecordSet; `label_field` picks the applied steering or the teacher label."""
-    from car_agent.recording import RecordingError, SessionReader
+    from drivelab.core.recording import RecordingError, SessionReader
 
     try:
         reader = SessionReader(path)

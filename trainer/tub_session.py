@@ -2,11 +2,12 @@
 
 Mapping (tub -> session): ``_session_id`` -> segment, ``_index`` -> seq, ``_timestamp_ms`` -> wall and
 capture time (Donkey stamps after inference, so this is the best a tub offers), ``user/angle`` ->
-steering, ``user/throttle`` -> throttle, ``user/mode`` -> mode, ``pilot/angle``/``pilot/throttle`` ->
-pilot outputs, ``deleted_indexes`` -> deletion marks, tub sessions and user metadata -> session notes.
+steering, ``user/throttle`` -> throttle, ``user/mode`` -> mode (Donkey's local_angle / local become
+pilot_steering / pilot), ``pilot/angle``/``pilot/throttle`` -> pilot outputs, ``deleted_indexes`` ->
+deletion marks, tub sessions and user metadata -> session notes. Every record is validated as a frame
+header before anything is written.
 Exported tubs carry extra ``drivelab/*`` inputs (segment, seq, capture time, label) so that an exported
-session re-imports identically; donkeycar ignores inputs its models do not use.
-"""
+session re-imports identically; donkeycar ignores inputs its models do not use."""
 
 from __future__ import annotations
 
@@ -15,7 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from car_agent.recording import SessionMeta, SessionReader, SessionWriter, mark_deleted
+from pydantic import ValidationError
+
+from drivelab.core.recording import SessionMeta, SessionReader, SessionWriter, mark_deleted
+from drivelab.core.wire import FrameHeader, Mode
 from trainer.errors import TubError
 from trainer.tub import (
     ANGLE_KEY,
@@ -28,6 +32,16 @@ from trainer.tub import (
     read_tub,
     write_tub,
 )
+
+# Donkey's drive modes as ours; our own names (in tubs we exported) pass through.
+DONKEY_MODES: dict[str, Mode] = {
+    "user": "user",
+    "local_angle": "pilot_steering",
+    "local": "pilot",
+    "teacher": "teacher",
+    "pilot_steering": "pilot_steering",
+    "pilot": "pilot",
+}
 
 # Extra inputs of exported tubs, in manifest order, with their donkey types.
 EXTRA_INPUTS = {
@@ -77,24 +91,29 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
             "tub": {"path": str(Path(tub_path).resolve()), "metadata": tub.metadata, "sessions": tub.sessions}
         },
     )
-    with SessionWriter.create(session_path, meta) as writer:
-        for r in tub.records:
-            v = r.values
-            wall = r.timestamp_ms / 1000.0
-            capture = v.get("drivelab/capture_time")
-            writer.append(
-                segment=str(v.get("drivelab/segment", r.session_id)),
+    rows = []  # every record is checked before the session is created: a bad tub leaves nothing behind
+    for r in tub.records:
+        v = r.values
+        wall = r.timestamp_ms / 1000.0
+        capture = v.get("drivelab/capture_time")
+        try:
+            header = FrameHeader(
                 seq=int(v.get("drivelab/seq", r.index)),
                 capture_time=float(capture) if capture is not None else wall,
-                wall_time=wall,
                 steering=float(v[ANGLE_KEY]),
                 throttle=float(v[THROTTLE_KEY]),
-                mode=str(v.get(MODE_KEY, "user")),
-                jpeg=tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b"",
+                mode=DONKEY_MODES.get(str(v.get(MODE_KEY, "user")), "user"),
                 pilot_steering=_opt(v, "pilot/angle"),
                 pilot_throttle=_opt(v, "pilot/throttle"),
                 label=_opt(v, "drivelab/label"),
             )
+        except (ValidationError, TypeError, ValueError) as exc:
+            raise TubError(f"{tub_path}: record {r.index} cannot be stored: {exc}") from exc
+        rows.append((r, header, str(v.get("drivelab/segment", r.session_id)), wall))
+    with SessionWriter.create(session_path, meta) as writer:
+        for r, header, segment, wall in rows:
+            jpeg = tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b""
+            writer.append(header, jpeg, segment=segment, wall_time=wall)
     if tub.deleted:
         mark_deleted(session_path, tub.deleted)
     return ImportReport(Path(session_path), len(tub.records), sorted(tub.deleted), tub.sessions)

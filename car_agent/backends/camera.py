@@ -17,10 +17,12 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from drivelab.core.errors import DrivelabError
+
 log = logging.getLogger(__name__)
 
 
-class CameraError(RuntimeError):
+class CameraError(DrivelabError, RuntimeError):
     """The camera could not be opened, or delivered no frame in time."""
 
 

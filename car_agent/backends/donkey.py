@@ -40,13 +40,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from car_agent.backends.camera import CameraError, FrameSource, Picamera2Source, ThreadedCamera, open_opencv
 from car_agent.backends.pca9685 import PCA9685, I2CBus, PWMError, open_i2c_bus
-from car_agent.core import Command, Observation
+from drivelab.core.errors import DrivelabError
+from drivelab.core.types import Command, Observation
 
 Ticks = Annotated[int, Field(ge=0, le=4095)]
 Channel = Annotated[int, Field(ge=0, le=15)]
 
 
-class DonkeyError(RuntimeError):
+class DonkeyError(DrivelabError, RuntimeError):
     """The Donkey backend cannot start: bad settings file, or hardware that does not answer."""
 
 

@@ -14,12 +14,13 @@ import threading
 import time
 from collections.abc import Callable
 
-from car_agent.core import STOP, CarBackend, Command, Observation
+from drivelab.core.errors import DrivelabError
+from drivelab.core.types import STOP, CarBackend, Command, Observation
 
 log = logging.getLogger(__name__)
 
 
-class GuardError(RuntimeError):
+class GuardError(DrivelabError, RuntimeError):
     """A request the guard refuses (e.g. arming while the server's heartbeat is missing)."""
 
 

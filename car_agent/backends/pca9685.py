@@ -11,6 +11,8 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
+from drivelab.core.errors import DrivelabError
+
 MODE1 = 0x00
 MODE2 = 0x01
 PRESCALE = 0xFE
@@ -23,7 +25,7 @@ MODE2_OUTDRV = 0x04
 OSC_HZ = 25_000_000
 
 
-class PWMError(RuntimeError):
+class PWMError(DrivelabError, RuntimeError):
     """The PWM board could not be opened or written."""
 
 

@@ -12,13 +12,14 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from car_agent.core import STOP, Command, Observation, Pilot
 from car_agent.pilots.onnx import OnnxPilot
 from car_agent.pilots.remote import RemoteUserPilot
-from car_agent.wire import MODES, Mode
+from drivelab.core.errors import DrivelabError
+from drivelab.core.types import STOP, Command, Observation, Pilot
+from drivelab.core.wire import MODES, Mode
 
 
-class ModePilotError(ValueError):
+class ModePilotError(DrivelabError, ValueError):
     """A mode, option or model the car cannot use right now (no teacher, no model, no throttle output)."""
 
 

@@ -1,6 +1,6 @@
 """The ONNX model pilot: a model artifact (model.onnx + card.json) run with onnxruntime, and its loading.
 
-The artifact format (card.json fields, zip layout, sha256) belongs to `car_agent.artifact`; this module
+The artifact format (card.json fields, zip layout, sha256) belongs to `drivelab.core.artifact`; this module
 only turns its `InputSpec` into tensors: resize the camera frame to ``source_height x width``, drop
 ``crop_top`` rows, reorder channels, scale, stack the last ``frames`` frames (``frame_step`` apart, oldest
 first) in the card's layout. Loading checks the sha256 (the command's and the card's), the card against
@@ -21,13 +21,14 @@ from urllib.parse import urljoin, urlsplit
 import cv2
 import numpy as np
 
-from car_agent import artifact, wire
-from car_agent.core import STOP, Command, Observation
+from drivelab.core import artifact, wire
+from drivelab.core.errors import DrivelabError
+from drivelab.core.types import STOP, Command, Observation
 
 MAX_ARTIFACT_BYTES = 256 * 1024 * 1024
 
 
-class ModelLoadError(RuntimeError):
+class ModelLoadError(DrivelabError, RuntimeError):
     """A model artifact that cannot be used: download, checksum, card, shape or warm-up failed."""
 
 

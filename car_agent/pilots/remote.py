@@ -6,7 +6,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from car_agent.core import STOP, Command, Observation
+from drivelab.core.types import STOP, Command, Observation
 
 
 class RemoteUserPilot:

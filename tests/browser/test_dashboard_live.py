@@ -176,7 +176,7 @@ def test_rest_errors_are_shown_to_the_operator(page: Any, stack: LiveStack) -> N
     from playwright.sync_api import expect
 
     card = open_dashboard(page, stack)
-    # The server owns the limits (car_agent.wire: at most 5000 ms); its refusal must reach the operator.
+    # The server owns the limits (drivelab.core.wire: at most 5000 ms); its refusal must reach the operator.
     delay = card.get_by_test_id("delay-input")
     delay.fill("6000")
     delay.press("Tab")

@@ -12,7 +12,7 @@ from typing import Any
 import httpx
 import pytest
 
-from car_agent.sim import SimConfig, make_sim
+from drivelab.sim import SimConfig, make_sim
 from tests.unit.car.carside import FakeBackend
 from tests.unit.car.harness import SteadyTeacher, car_public, car_running, command, wait_until
 
@@ -35,7 +35,6 @@ def frames_of(server: Any, session_id: str) -> list[dict[str, Any]]:
 
 def test_simulated_car_streams_teacher_labels_pose_and_latency(live_server: Any) -> None:
     sim = make_sim(SimConfig(), realtime=True)
-    physics = sim.sim.car
     with car_running(
         live_server.base_url,
         live_server.car_token("sim-7"),
@@ -46,8 +45,6 @@ def test_simulated_car_streams_teacher_labels_pose_and_latency(live_server: Any)
         armed_at_start=True,
         teacher=sim.teacher,
         label_from_teacher=True,
-        events=sim.drain_events,
-        pose=lambda: (physics.x, physics.y, physics.yaw),
     ):
         car = wait_until(
             lambda: (

@@ -7,7 +7,7 @@ from typing import Any
 
 import httpx
 
-from car_agent.core import STOP, Command
+from drivelab.core.types import STOP, Command
 from server.runner import ThreadedServer
 from server.settings import ServerSettings
 from tests.unit.car.carside import FakeBackend

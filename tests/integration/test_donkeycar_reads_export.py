@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from car_agent.recording import SessionReader
+from drivelab.core.recording import SessionReader
 from tests.unit.trainer.trainer_synthetic import FIXTURE_TUB
 from trainer.tub_session import export_session, import_tub
 

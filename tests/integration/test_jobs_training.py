@@ -16,11 +16,11 @@ import cv2
 import httpx
 import pytest
 
-from car_agent.artifact import read_artifact
 from car_agent.drive import DriveLoop, StepRecord
-from car_agent.sim import make_sim
-from server.car_client import WireCar
+from drivelab.core.artifact import read_artifact
+from drivelab.sim import make_sim
 from tests.integration.conftest import LiveServer
+from tests.wire_car import WireCar
 
 FRAMES = 100
 

@@ -8,9 +8,9 @@ import os
 import httpx
 import pytest
 
-from car_agent.recording import SessionReader
-from server.car_client import WireCar
+from drivelab.core.recording import SessionReader
 from tests.integration.conftest import ServerProcess
+from tests.wire_car import WireCar
 
 
 def _jpeg(seq: int) -> bytes:

@@ -12,9 +12,9 @@ import pytest
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-from car_agent import wire
-from server.car_client import WireCar
+from drivelab.core import wire
 from tests.integration.conftest import LiveServer
+from tests.wire_car import WireCar
 
 JPEG = b"\xff\xd8" + bytes(2000) + b"\xff\xd9"
 

@@ -6,8 +6,8 @@ import asyncio
 
 import httpx
 
-from server.car_client import WireCar
 from tests.integration.conftest import LiveServer
+from tests.wire_car import WireCar
 
 JPEG = b"\xff\xd8" + bytes(500) + b"\xff\xd9"
 

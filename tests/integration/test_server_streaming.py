@@ -12,9 +12,9 @@ import httpx
 import numpy as np
 from websockets.asyncio.client import connect
 
-from car_agent.recording import SessionReader
-from server.car_client import WireCar
+from drivelab.core.recording import SessionReader
 from tests.integration.conftest import LiveServer
+from tests.wire_car import WireCar
 
 
 def _jpegs(n: int) -> list[bytes]:

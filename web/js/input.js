@@ -1,5 +1,5 @@
 // Pure mappings from keyboard keys and gamepad state to a drive command {steering, throttle}.
-// Steering > 0 turns left (car_agent/core.py Command), throttle < 0 brakes / reverses.
+// Steering > 0 turns left (drivelab/core/types.py Command), throttle < 0 brakes / reverses.
 
 export const STEER_LEFT_KEYS = Object.freeze(["ArrowLeft", "KeyA"]);
 export const STEER_RIGHT_KEYS = Object.freeze(["ArrowRight", "KeyD"]);

@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Body, HTTPException, status
 
-from car_agent import wire
+from drivelab.core import wire
 from server.deps import HubDep, Operator, TokensDep
 from server.hub import CarNotConnected
 from server.models import CarPublic, CarTokenPublic, CommandPublic, car_public

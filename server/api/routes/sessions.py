@@ -1,17 +1,21 @@
-"""Recording sessions: start/stop, list, read frames and telemetry, delete (confirmed) and restore."""
+"""Recording sessions: start/stop, list, read frames, telemetry and events, mark frames, delete, restore."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from car_agent import recording as rec
+from drivelab.core import recording as rec
+from drivelab.core.events import Event, EventKind, EventSource
 from server.db import DELETED, SessionRow
 from server.deps import DbDep, HubDep, Operator, ReadersDep, RecorderDep
 from server.models import (
+    EventPage,
+    EventPublic,
     FrameMarks,
     FrameMarksPublic,
     FramePage,
@@ -45,7 +49,7 @@ async def start_session(body: SessionCreate, hub: HubDep, recorder: RecorderDep)
     if link is None or not link.connected:
         raise HTTPException(status.HTTP_409_CONFLICT, f"car {body.car_id} is not connected")
     try:
-        row = await recorder.start_in_pool(body.car_id, link.state)
+        row = await recorder.start(body.car_id, link.state)
     except AlreadyRecording as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     hub.notify_recording(body.car_id, row.id, True)
@@ -124,24 +128,73 @@ def frame_jpeg(
     return Response(data, media_type="image/jpeg")
 
 
+@router.get("/{session_id}/events", response_model=EventPage)
+def list_events(
+    session_id: str,
+    db: DbDep,
+    readers: ReadersDep,
+    kind: Annotated[
+        list[EventKind] | None, Query(description="only these kinds (repeat the parameter)")
+    ] = None,
+    source: Annotated[list[EventSource] | None, Query(description="only these sources")] = None,
+    seq_from: Annotated[
+        int | None, Query(ge=0, description="frame seq >= this (events without seq excluded)")
+    ] = None,
+    seq_to: Annotated[
+        int | None, Query(ge=0, description="frame seq <= this (events without seq excluded)")
+    ] = None,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+) -> EventPage:
+    """The session's durable events in stored order: laps, infractions, marks, deletions, commands, ..."""
+    with _reader(db, readers, session_id) as r:
+        events = r.events()
+    kinds, sources = set(kind or ()), set(source or ())
+    matching = [
+        (i, e)
+        for i, e in enumerate(events)
+        if (not kinds or e.kind in kinds)
+        and (not sources or e.source in sources)
+        and (seq_from is None or (e.seq is not None and e.seq >= seq_from))
+        and (seq_to is None or (e.seq is not None and e.seq <= seq_to))
+    ]
+    page = [EventPublic(**e.model_dump(), index=i) for i, e in matching[offset : offset + limit]]
+    return EventPage(session_id=session_id, total=len(matching), offset=offset, events=page)
+
+
 @router.post("/{session_id}/frames/delete", response_model=FrameMarksPublic)
-def delete_frames(session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:
-    """Mark frames deleted (restorable: the data stays; POST .../frames/restore undoes it)."""
-    return _marks(rec.mark_deleted, session_id, body, db, readers)
+async def delete_frames(
+    session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+) -> FrameMarksPublic:
+    """Mark frames deleted (restorable: the data stays; POST .../frames/restore undoes it). The mark is a
+    durable `delete` event of the session when this answers."""
+    return await _marks(EventKind.DELETE, session_id, body, db, readers, recorder)
 
 
 @router.post("/{session_id}/frames/restore", response_model=FrameMarksPublic)
-def restore_frames(session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:
-    return _marks(rec.restore, session_id, body, db, readers)
+async def restore_frames(
+    session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+) -> FrameMarksPublic:
+    """Take deletion marks back (a durable `restore` event)."""
+    return await _marks(EventKind.RESTORE, session_id, body, db, readers, recorder)
 
 
-def _marks(fn, session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep) -> FrameMarksPublic:  # type: ignore[no-untyped-def]
-    row = _row(db, session_id)
-    try:
-        marks = fn(row.path, body.indexes)
-    except rec.InvalidRecordError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
-    return FrameMarksPublic(session_id=session_id, deleted=sorted(marks))
+async def _marks(
+    kind: EventKind, session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+) -> FrameMarksPublic:
+    row = await asyncio.to_thread(_row, db, session_id)
+
+    def events() -> list[Event]:
+        with _reader(db, readers, session_id) as r:
+            return rec.mark_events(kind, body.all_indexes(), len(r))
+
+    await recorder.add_events(row, await asyncio.to_thread(events))
+
+    def deleted() -> list[int]:
+        with _reader(db, readers, session_id) as r:
+            return sorted(r.deleted)
+
+    return FrameMarksPublic(session_id=session_id, deleted=await asyncio.to_thread(deleted))
 
 
 @router.delete("/{session_id}", response_model=SessionPublic)

@@ -18,8 +18,8 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from car_agent import wire
-from car_agent.core import STOP, Command, Observation
+from drivelab.core import wire
+from drivelab.core.types import STOP, Command, Observation
 
 T = TypeVar("T")
 

@@ -11,8 +11,8 @@ from typing import Any
 import httpx
 
 from car_agent.agent import AgentConfig, CarAgent
-from car_agent.core import CarBackend, Command, Observation, Pilot
 from car_agent.link import LinkConfig
+from drivelab.core.types import CarBackend, Command, Observation, Pilot
 
 
 class SteadyTeacher:
@@ -40,16 +40,12 @@ def car_running(
     car_id: str,
     teacher: Pilot | None = None,
     label_from_teacher: bool = False,
-    events: Callable[[], Any] | None = None,
-    pose: Callable[[], tuple[float, float, float] | None] | None = None,
     **config: Any,
 ) -> Iterator[CarAgent]:
     """Start the agent on a thread; stop it (and check it stopped) on exit."""
     cfg = AgentConfig(car_id=car_id, backend=config.pop("backend", "fake"), **config)
     link = LinkConfig(server=base_url, token=token, backoff_initial_s=0.05, backoff_max_s=0.3)
-    agent = CarAgent(
-        cfg, car, link, teacher=teacher, label_from_teacher=label_from_teacher, events=events, pose=pose
-    )
+    agent = CarAgent(cfg, car, link, teacher=teacher, label_from_teacher=label_from_teacher)
     stop = threading.Event()
     thread = threading.Thread(target=agent.run, args=(stop,), name=f"car-{car_id}")
     thread.start()

@@ -12,10 +12,10 @@ from contextlib import contextmanager
 
 import pytest
 
-from car_agent import wire
-from car_agent.agent import AgentConfig, CarAgent, event_from_sim
-from car_agent.core import Command, Observation
+from car_agent.agent import AgentConfig, CarAgent
 from car_agent.link import LinkConfig
+from drivelab.core import wire
+from drivelab.core.types import Command, Observation
 from tests.unit.car.carside import FakeBackend, WireServer
 from tests.unit.car.onnx_models import artifact_zip, card_for, mean_model
 
@@ -47,7 +47,11 @@ def running(server: WireServer, backend: FakeBackend, **kw: object) -> Iterator[
 def test_commands_round_trip_with_acks_and_state() -> None:
     with WireServer() as server, running(server, FakeBackend()) as agent:
         hello = server.log.hellos[0]
-        assert (hello.car_id, hello.boot_id, hello.protocol_version) == ("car-7", agent.boot_id, 1)
+        assert (hello.car_id, hello.boot_id, hello.protocol_version) == (
+            "car-7",
+            agent.boot_id,
+            wire.PROTOCOL_VERSION,
+        )
         assert "teacher" in hello.capabilities
         ack = server.command(wire.SetThrottle(throttle=0.4), "c1")
         assert ack.ok and ack.state is not None and ack.state.throttle == 0.4
@@ -129,22 +133,6 @@ def test_dropped_link_stops_the_car_within_half_a_second_and_needs_re_arming() -
         ack = server.command(wire.Arm(), "re-arm")
         assert ack.ok
         server.wait_for(lambda: backend.last() == Command(0.25, 0.35) or None, what="driving again")
-
-
-def test_sim_events_become_wire_events() -> None:
-    lap = {
-        "type": "lap",
-        "time": 3.0,
-        "lap": 1,
-        "lap_time": 14.2,
-        "infractions": 0,
-        "x": 0.1,
-        "y": 0.2,
-        "seq": 60,
-    }
-    ev = event_from_sim(lap)
-    assert ev is not None and ev.kind == "lap" and ev.lap_time_s == 14.2 and ev.position == (0.1, 0.2)
-    assert event_from_sim({"type": "mystery"}) is None
 
 
 def test_model_push_hot_swaps_and_a_bad_push_keeps_the_old_model() -> None:

@@ -10,22 +10,19 @@ from contextlib import contextmanager
 import pydantic
 import pytest
 
-from car_agent import wire
 from car_agent.agent import AgentConfig, CarAgent
-from car_agent.core import Command, Observation
 from car_agent.link import LinkConfig
 from car_agent.pilots.modes import ModePilotError
-from car_agent.sim import SimCar, make_sim
+from drivelab.core import wire
+from drivelab.core.types import Command, Observation
+from drivelab.sim import SimCar, make_sim
 from tests.unit.car.carside import FakeBackend, WireServer
 
 
 def sim_agent(server_url: str, car: SimCar, mode: wire.Mode) -> CarAgent:
     config = AgentConfig(car_id="sim-t", backend="sim", mode=mode, armed_at_start=True)
     link = LinkConfig(server=server_url, token="t", backoff_initial_s=0.05, backoff_max_s=0.2)
-    return CarAgent(
-        config, car.backend, link, teacher=car.teacher, label_from_teacher=True, clock=car.clock,
-        events=car.drain_events,
-    )  # fmt: skip
+    return CarAgent(config, car.backend, link, teacher=car.teacher, label_from_teacher=True, clock=car.clock)
 
 
 @contextmanager
@@ -145,3 +142,13 @@ def test_pilot_options_are_applied_all_or_nothing() -> None:
     agent.execute(wire.SetPilotOptions(teacher_speed_m_s=0.5, pipelined=True, nominal_compute_ms=40.0))
     assert car.teacher.plan.speed == 0.5 and agent.delay.pipelined
     assert agent.delay.nominal_compute_s == pytest.approx(0.040)
+
+
+def test_a_predictive_teacher_plans_for_every_delay_change() -> None:
+    link = LinkConfig(server="http://127.0.0.1:9", token="t")
+    car = make_sim(speed="fast", predictive=True)
+    agent = CarAgent(AgentConfig(car_id="p", backend="sim"), car.backend, link, teacher=car.teacher)
+    agent.execute(wire.SetDelay(artificial_delay_ms=100))  # set_delay used to leave the teacher behind
+    assert agent.delay.compute == "measured" and car.teacher.latency_s == pytest.approx(0.100)
+    agent.execute(wire.SetPilotOptions(compute="nominal", nominal_compute_ms=40.0))
+    assert car.teacher.latency_s == pytest.approx(0.140)

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 CAR_MODULES = [
-    "car_agent.wire",
+    "drivelab.core.wire",
     "car_agent.link",
     "car_agent.spool",
     "car_agent.agent",

@@ -15,8 +15,8 @@ import pytest
 from car_agent.backends.camera import CameraError, ThreadedCamera
 from car_agent.backends.donkey import CameraSettings, DonkeyError, load_settings, open_donkey
 from car_agent.backends.pca9685 import LED0_ON_L, MODE1, PRESCALE, prescale_for
-from car_agent.core import Command, RealClock
 from car_agent.drive import DriveLoop
+from drivelab.core.types import Command, RealClock
 
 pytestmark = pytest.mark.hardware
 

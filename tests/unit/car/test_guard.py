@@ -8,7 +8,7 @@ import time
 import pytest
 
 from car_agent.backends.guard import GuardedBackend, GuardError
-from car_agent.core import STOP, Command
+from drivelab.core.types import STOP, Command
 from tests.unit.car.carside import FakeBackend
 
 

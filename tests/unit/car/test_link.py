@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from car_agent import wire
 from car_agent.link import Link, LinkConfig, LinkError, car_ws_url
 from car_agent.spool import Spool
+from drivelab.core import wire
 from tests.unit.car.carside import WireServer
 
 STATE = wire.CarState(

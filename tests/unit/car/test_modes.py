@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from car_agent.core import STOP, Command, Observation
 from car_agent.pilots.modes import ModePilot, ModePilotError
 from car_agent.pilots.onnx import OnnxPilot, build_pilot
 from car_agent.pilots.remote import RemoteUserPilot
+from drivelab.core.types import STOP, Command, Observation
 from tests.unit.car.onnx_models import card_for, mean_model
 
 

@@ -9,9 +9,9 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from car_agent import wire
-from car_agent.core import STOP, Observation
 from car_agent.pilots.onnx import ModelLoadError, build_pilot, load_model_dir, load_model_from_url
+from drivelab.core import wire
+from drivelab.core.types import STOP, Observation
 from tests.unit.car.onnx_models import ArtifactServer, artifact_zip, card_for, mean_model
 
 

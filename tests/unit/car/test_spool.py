@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from car_agent import wire
 from car_agent.spool import FrameStreamer, OutgoingFrame, Spool, SpoolError
+from drivelab.core import wire
 
 
 def test_ack_is_cumulative_and_after_returns_in_order() -> None:

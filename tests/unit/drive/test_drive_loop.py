@@ -7,8 +7,8 @@ import threading
 import numpy as np
 import pytest
 
-from car_agent.core import STOP, Command, Observation
 from car_agent.drive import DelayConfig, DriveLoop, DriveLoopError, StepRecord
+from drivelab.core.types import STOP, Command, Observation
 
 
 class ManualClock:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from car_agent import wire
+from drivelab.core import wire
 from server import cli
 from server.db import Database
 from server.hub import CarHub
@@ -83,7 +83,7 @@ def test_hub_dedups_records_and_acks_once_durable(tmp_path: Path) -> None:
             pass
 
         link = await hub.connect(_hello("c1", "b1"), out, close)
-        row = recorder.start("c1", link.state)
+        row = await recorder.start("c1", link.state)
         for seq in (0, 1, 2, 1, 2, 3):  # 1 and 2 replayed
             hub.on_frame(link, _frame(seq))
         sent: list[str] = []
@@ -126,7 +126,7 @@ def test_no_frame_ack_before_a_stopping_session_is_durable(tmp_path: Path) -> No
             pass
 
         link = await hub.connect(_hello("c1", "b1"), out, close)
-        await recorder.start_in_pool("c1", link.state)
+        await recorder.start("c1", link.state)
         writer = recorder.active["c1"].writer
         real_close = writer.close
 
@@ -184,7 +184,7 @@ def test_commit_loop_survives_an_unexpected_error(tmp_path: Path) -> None:
             pass
 
         link = await hub.connect(_hello("c1", "b1"), out, close)
-        await recorder.start_in_pool("c1", link.state)
+        await recorder.start("c1", link.state)
         hub.on_frame(link, _frame(0))
         seq = -1
         async with asyncio.timeout(10):

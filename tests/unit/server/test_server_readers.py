@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from car_agent import recording as rec
+from drivelab.core import recording as rec
 from server.sessions_store import SessionReaders
+from tests.recording_helpers import append_frame
 
 
 def _session(root: Path, name: str, frames: int) -> Path:
@@ -13,7 +14,8 @@ def _session(root: Path, name: str, frames: int) -> Path:
     meta = rec.SessionMeta(session_id=name, car_id="car", created_at=0.0, source="live")
     writer = rec.SessionWriter.create(path, meta)
     for seq in range(frames):
-        writer.append(
+        append_frame(
+            writer,
             segment="boot", seq=seq, capture_time=float(seq), wall_time=float(seq), steering=0.0,
             throttle=0.0, mode="user", jpeg=b"\xff\xd8" + bytes([seq]) * 8,
         )  # fmt: skip

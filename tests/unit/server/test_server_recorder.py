@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from car_agent import wire
+from drivelab.core import wire
 from server.db import DELETED, RECORDING, STOPPED, Database
 from server.recorder import AlreadyRecording, NotRecording, Recorder, SessionBusy, SessionMissing
 
@@ -23,9 +23,9 @@ def _recorder(tmp_path: Path) -> Recorder:
 
 def test_crashed_session_is_resumed_then_closed_out(tmp_path: Path) -> None:
     first = _recorder(tmp_path)
-    row = first.start("car", None)
+    row = asyncio.run(first.start("car", None))
     with pytest.raises(AlreadyRecording):
-        first.start("car", None)
+        asyncio.run(first.start("car", None))
     active = first.active["car"]
     for seq in range(5):
         first.append(active, "boot", _header(seq), b"\xff\xd8x", offset=1000.0)
@@ -33,7 +33,7 @@ def test_crashed_session_is_resumed_then_closed_out(tmp_path: Path) -> None:
     # "Crash": the first recorder is abandoned without close(); a new server starts on the same data.
     second = _recorder(tmp_path)
     assert second.db.get_session(row.id).status == RECORDING  # type: ignore[union-attr]
-    resumed = second.resume("car")
+    resumed = asyncio.run(second.resume("car"))
     assert resumed is not None and resumed.writer.count == 5 and resumed.writer.last_seq("boot") == 4
     second.append(resumed, "boot", _header(5), b"\xff\xd8y", offset=1000.0)
     stopped = asyncio.run(second.stop("car"))
@@ -47,7 +47,7 @@ def test_crashed_session_is_resumed_then_closed_out(tmp_path: Path) -> None:
 
 def test_orphan_session_stopped_from_disk_and_delete_restore(tmp_path: Path) -> None:
     first = _recorder(tmp_path)
-    row = first.start("car", None)
+    row = asyncio.run(first.start("car", None))
     active = first.active["car"]
     for seq in range(3):
         first.append(active, "boot", _header(seq), b"\xff\xd8x", offset=0.0)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from car_agent.sim import Track, get_track
+from drivelab.sim import Track, get_track
 
 
 @pytest.fixture(scope="session")

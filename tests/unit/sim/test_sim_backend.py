@@ -7,9 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from car_agent.core import STOP, Command, Observation
 from car_agent.drive import DelayConfig, DriveLoop, StepRecord
-from car_agent.sim import SimBackend, SimClosedError, SimConfig, Simulator, VirtualClock, make_sim
+from drivelab.core.types import STOP, Command, Observation
+from drivelab.sim import SimBackend, SimClosedError, SimConfig, Simulator, VirtualClock, make_sim
+from drivelab.sim.backend import sim_event_to_event
+from drivelab.sim.events import LapEvent
 
 NO_EFFECTS = SimConfig().with_effects(False)
 
@@ -139,7 +141,9 @@ def test_realtime_mode_follows_the_wall_clock() -> None:
     clock.t += 1.0
     backend.read()
     (hit,) = backend.drain_events()
-    assert 100.8 < hit.time < 101.8  # on the capture clock, like the frames
+    assert hit.kind == "infraction" and hit.source == "sim" and hit.detail == "wall"
+    assert hit.time is not None and 100.8 < hit.time < 101.8  # on the capture clock, like the frames
+    assert hit.position == pytest.approx((sim.events[0].x, sim.events[0].y))
     assert sim.events[0].time == pytest.approx(hit.time - 100.0)
 
 
@@ -173,3 +177,10 @@ def test_realtime_stall_pauses_the_world_instead_of_replaying_it(caplog: pytest.
     assert "pausing the world" in caplog.text
     sim.step_to(float("nan"))
     assert sim.time < 0.01
+
+
+def test_sim_laps_become_session_events() -> None:
+    lap = LapEvent(time=3.0, lap=1, lap_time=14.2, infractions=0, x=0.1, y=0.2, seq=60)
+    ev = sim_event_to_event(lap)
+    assert (ev.kind, ev.source, ev.lap, ev.lap_time_s, ev.seq) == ("lap", "sim", 1, 14.2, 60)
+    assert ev.position == (0.1, 0.2) and ev.data == {"infractions": 0} and ev.eseq is None

@@ -79,13 +79,13 @@ def test_cli_module_and_package_import_no_numpy_or_opencv() -> None:
     import subprocess
     import sys
 
-    code = "import sys, car_agent.sim.cli; print(sorted(m for m in ('numpy', 'cv2') if m in sys.modules))"
+    code = "import sys, drivelab.sim.cli; print(sorted(m for m in ('numpy', 'cv2') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
 
 def test_package_exports_resolve() -> None:
-    import car_agent.sim as sim
+    import drivelab.sim as sim
 
     for name in sim.__all__:
         assert getattr(sim, name) is not None

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from car_agent.core import Observation
-from car_agent.sim import CarParams, SimConfig, SimConfigError, Simulator, Teacher
-from car_agent.sim.physics import CarPhysics, G
+from drivelab.core.types import Observation
+from drivelab.sim import CarParams, SimConfig, SimConfigError, Simulator, Teacher
+from drivelab.sim.physics import CarPhysics, G
 
 
 def _drive(car: CarPhysics, steering: float, throttle: float, seconds: float) -> list[tuple[float, ...]]:

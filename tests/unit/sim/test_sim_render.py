@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from car_agent.core import Command
-from car_agent.sim import CameraParams, SimBackend, SimConfig, Simulator, Track
-from car_agent.sim.render import Renderer
-from car_agent.sim.textures import FLOOR_RES
+from drivelab.core.types import Command
+from drivelab.sim import CameraParams, SimBackend, SimConfig, Simulator, Track
+from drivelab.sim.render import Renderer
+from drivelab.sim.textures import FLOOR_RES
 
 
 def _project(cam: CameraParams, pose: tuple[float, float, float], world: np.ndarray) -> np.ndarray:
@@ -126,7 +126,7 @@ def test_motion_blur_grows_with_speed_and_lighting_drifts(tartu17: Track) -> Non
 
 
 def test_invalid_camera_parameters_are_refused() -> None:
-    from car_agent.sim import SimConfigError
+    from drivelab.sim import SimConfigError
 
     with pytest.raises(SimConfigError, match="fov_diag_deg"):
         CameraParams(fov_diag_deg=10)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from car_agent.drive import DelayConfig
-from car_agent.sim import REGIMES, SimConfig, SimConfigError, SpeedPlan, parse_speed
-from car_agent.sim.session import drive_laps
+from drivelab.sim import REGIMES, SimConfig, SimConfigError, SpeedPlan, parse_speed
+from drivelab.sim.session import drive_laps
 
 NO_EFFECTS = SimConfig().with_effects(False)  # physics is the same; frames are cheaper
 
@@ -71,8 +71,8 @@ def test_predictive_teacher_turns_earlier_than_the_plain_one() -> None:
 
 def test_task_shift_the_same_place_needs_earlier_and_steeper_steering_when_fast() -> None:
     """The paper's first finding, in the expert's labels: near and in turn 1, faster means more steering."""
-    from car_agent.core import Observation
-    from car_agent.sim import Simulator, Teacher
+    from drivelab.core.types import Observation
+    from drivelab.sim import Simulator, Teacher
 
     def lap_2_steering(plan: str) -> np.ndarray:
         sim = Simulator(NO_EFFECTS)
@@ -104,7 +104,7 @@ def test_a_new_speed_cap_replans_the_curvature_profile_live() -> None:
     import dataclasses
     import time
 
-    from car_agent.sim import Simulator, Teacher
+    from drivelab.sim import Simulator, Teacher
 
     sim = Simulator(NO_EFFECTS)
     teacher = Teacher(sim, "expert", fixed_throttle=0.3)

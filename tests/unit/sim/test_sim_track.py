@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from car_agent.sim import Track, TrackError, get_track, load_track_file, track_from_spec
-from car_agent.sim.tracks import TARTU17
+from drivelab.sim import Track, TrackError, get_track, load_track_file, track_from_spec
+from drivelab.sim.tracks import TARTU17
 
 
 def test_tartu17_matches_the_paper(tartu17: Track) -> None:

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from car_agent.core import STOP, Command
-from car_agent.sim import InfractionEvent, LapEvent, SimConfig, Simulator
+from drivelab.core.types import STOP, Command
+from drivelab.sim import InfractionEvent, LapEvent, SimConfig, Simulator
 
 
 def _hit_the_wall(sim: Simulator) -> None:
@@ -101,8 +101,8 @@ def test_transport_delay_reaches_the_actuators_later() -> None:
 
 
 def test_lap_event_counts_the_infractions_of_its_lap() -> None:
-    from car_agent.core import Observation
-    from car_agent.sim import Teacher
+    from drivelab.core.types import Observation
+    from drivelab.sim import Teacher
 
     sim = Simulator(SimConfig(penalty_s=0.5))
     _hit_the_wall(sim)

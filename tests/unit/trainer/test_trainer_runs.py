@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from car_agent.artifact import read_artifact, sha256_file
+from drivelab.core.artifact import read_artifact, sha256_file
 from tests.unit.trainer.trainer_synthetic import FIXTURE_TUB
 from trainer.export import onnx_session
 from trainer.runs import RunSpec, load_run, open_sources, prepare_data, train_run

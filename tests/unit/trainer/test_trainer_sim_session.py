@@ -1,5 +1,5 @@
 """A small simulator session recorded through the real recording writer trains through the normal dataset path
-(read back with car_agent.recording.SessionReader), and the artifact drives the car's ONNX pilot."""
+(read back with drivelab.core.recording.SessionReader), and the artifact drives the car's ONNX pilot."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ import pytest
 
 from car_agent.drive import DriveLoop, StepRecord
 from car_agent.pilots.onnx import load_model_dir
-from car_agent.recording import SessionMeta, SessionReader, SessionWriter
-from car_agent.sim import make_sim
+from drivelab.core.recording import SessionMeta, SessionReader, SessionWriter
+from drivelab.sim import make_sim
+from tests.recording_helpers import append_frame
 from trainer.errors import EvaluationError
 from trainer.evaluation import load_group
 from trainer.runs import RunSpec, train_run
@@ -36,7 +37,8 @@ def sim_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
         def record(step: StepRecord) -> None:
             ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(step.obs.image, cv2.COLOR_RGB2BGR))
             assert ok
-            writer.append(
+            append_frame(
+                writer,
                 segment="boot-1",
                 seq=step.obs.seq,
                 capture_time=step.obs.capture_time,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from car_agent.recording import SessionReader
+from drivelab.core.recording import SessionReader
 from tests.unit.trainer.trainer_synthetic import FIXTURE_TUB
 from trainer.cli import add_commands
 from trainer.errors import TubError

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 
+from tests.fixture_paths import DONKEY_TUB_V2
 from trainer.sources import MemoryRecord, RecordSet, from_records
 
-# CI clones the repo with shared/ beside it: <repo>/../shared/fixtures/donkey-tub-v2
-FIXTURE_TUB = Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures" / "donkey-tub-v2"
+FIXTURE_TUB = DONKEY_TUB_V2  # written by donkeycar 5.3 (tests/fixtures/README.md)
 
 
 def jpeg_of_value(value: int, shape: tuple[int, int] = (16, 16)) -> bytes:

@@ -71,6 +71,6 @@ def test_modes_in_the_mode_select_match_js_modes() -> None:
 
 
 def test_js_modes_match_the_wire_protocol() -> None:
-    from car_agent import wire
+    from drivelab.core import wire
 
     assert js_frozen_array(PROTOCOL_JS.read_text(encoding="utf-8"), "MODES") == list(wire.MODES)

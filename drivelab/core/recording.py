@@ -1,0 +1,758 @@
+"""The on-disk recording session format: one writer and one reader side by side (nobody else parses it).
+
+A session is a folder::
+
+    session.json          SessionMeta, written atomically (tmp + fsync + rename)
+    frames-00000.dlrec    append-only data files of frame records; a new file every `file_bytes`
+    events.dlrec          append-only event records: laps, infractions, marks, deletions, commands, ...
+    deleted.json          format 1 only: deletion marks {"deleted": [...]}, read as the initial set
+
+Each record is ``RECORD_PREFIX`` (magic, header length, payload length, CRC-32) + UTF-8 JSON header + the
+payload: for a frame the JPEG bytes exactly as received, for an event nothing. The CRC covers both lengths,
+the header and the payload, so a torn or zero-filled tail after ``kill -9`` or a power cut is recognised
+and ignored by the reader and truncated when a writer reopens the session. ``SessionWriter.sync()`` makes
+everything appended so far durable (write + fdatasync, frames and events), which lets a server commit a
+whole batch with one fsync per file and then acknowledge it.
+
+One record schema: a frame's JSON header is the car's `wire.FrameHeader` as validated on the wire plus the
+server's `segment` (car boot) and `wall_time` — `StoredFrame`, a subclass, so a field added to the header
+is stored, read and served with no other change. An event is `events.StoredEvent`. Deletion marks are
+`delete` / `restore` events; the deleted set is derived by replaying them, so concurrent marks cannot lose
+each other (each is one appended record). Format versions: see docs/recording-format.md.
+
+Errors::
+
+    drivelab.core.errors.DrivelabError
+    └── RecordingError              500
+        ├── SessionExistsError      409  create() on a folder that already holds a session
+        ├── SessionNotFoundError    404  no session.json where one was expected
+        ├── InvalidRecordError      422  a value that cannot be stored (seq not increasing, bad index, ...)
+        └── WriterClosedError       500  append/sync after close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import struct
+import threading
+import time
+import zlib
+from array import array
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import TracebackType, UnionType
+from typing import Annotated, Any, Union, get_args, get_origin
+
+import numpy as np
+from pydantic import Field, ValidationError
+
+from drivelab.core.errors import DrivelabError
+from drivelab.core.events import Event, EventKind, EventSource, StoredEvent, chunk_ranges, to_ranges
+from drivelab.core.wire import FrameHeader
+
+# 1: the first landing (frames only, deletion marks in deleted.json). 2: + events.dlrec, deletion marks as
+# events, frame headers are StoredFrame (with "type"). A reader reads every version up to its own.
+FORMAT_VERSION = 2
+META_FILE = "session.json"
+DELETED_FILE = "deleted.json"
+EVENTS_FILE = "events.dlrec"
+DATA_GLOB = "frames-*.dlrec"
+RECORD_MAGIC = b"DLR1"
+# magic, header length, payload length, CRC-32 of (lengths + header + payload); little-endian.
+RECORD_PREFIX = struct.Struct("<4sIII")
+MAX_HEADER_BYTES = 64 * 1024
+MAX_JPEG_BYTES = 16 * 1024 * 1024
+DEFAULT_FILE_BYTES = 512 * 1024 * 1024
+_LENGTHS = struct.Struct("<II")
+
+
+class RecordingError(DrivelabError):
+    """Base of every recording-format error."""
+
+
+class SessionExistsError(RecordingError):
+    """The target folder already holds a session."""
+
+    http_status = 409
+
+
+class SessionNotFoundError(RecordingError):
+    """The folder holds no session (no session.json)."""
+
+    http_status = 404
+
+
+class InvalidRecordError(RecordingError, ValueError):
+    """A value that the format cannot store."""
+
+    http_status = 422
+
+
+class WriterClosedError(RecordingError):
+    """The writer was used after close()."""
+
+
+Segment = Annotated[str, Field(min_length=1, max_length=128)]
+
+
+class StoredFrame(FrameHeader):
+    """A frame as stored: the car's header exactly as validated on the wire, plus the server's facts."""
+
+    segment: Segment  # contiguous-capture segment: car boot id (live) or tub _session_id (import)
+    wall_time: Annotated[float, Field(ge=-1e12, le=1e12)]  # unix seconds of capture (car clock + offset)
+
+
+class FrameRecord(StoredFrame):
+    """One stored frame read back: its position in the session, the stored fields and the JPEG."""
+
+    index: int  # position in the session, 0..n-1
+    jpeg: bytes = Field(default=b"", repr=False)  # exactly as received; b"" when read without it
+
+
+def _column_kind(annotation: Any) -> str:
+    """How telemetry() stores a StoredFrame field: 'float', 'int', 'pose' (a tuple) or 'object'."""
+    options = get_args(annotation) if get_origin(annotation) in (Union, UnionType) else (annotation,)
+    base = [get_args(a)[0] if get_origin(a) is Annotated else a for a in options if a is not type(None)]
+    if any(get_origin(b) is tuple for b in base):
+        return "pose"
+    if all(b is float for b in base):
+        return "float"
+    if all(b is int for b in base):
+        return "int"
+    return "object"
+
+
+# Column kinds of the stored fields, derived from the one schema (the literal "type" is left out).
+_COLUMNS: dict[str, str] = {
+    name: _column_kind(f.annotation) for name, f in StoredFrame.model_fields.items() if name != "type"
+}
+
+
+@dataclass(frozen=True)
+class SessionMeta:
+    """Session metadata, stored as session.json."""
+
+    session_id: str
+    car_id: str
+    created_at: float  # unix seconds
+    source: str  # "live" | "tub-import" | "sim"
+    mode: str | None = None
+    model_id: str | None = None
+    throttle: float | None = None
+    artificial_delay_ms: float | None = None
+    notes: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format_version": FORMAT_VERSION, **asdict(self)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> SessionMeta:
+        """Parse session.json content; raises RecordingError on missing or ill-typed fields."""
+        version = data.get("format_version", 1)
+        if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+            raise RecordingError(
+                f"session format {version!r}: this drivelab reads formats 1 to {FORMAT_VERSION} "
+                "(a newer drivelab wrote it?)"
+            )
+        try:
+            return cls(
+                session_id=str(data["session_id"]),
+                car_id=str(data["car_id"]),
+                created_at=float(data["created_at"]),
+                source=str(data["source"]),
+                mode=data.get("mode"),
+                model_id=data.get("model_id"),
+                throttle=_opt_float(data.get("throttle")),
+                artificial_delay_ms=_opt_float(data.get("artificial_delay_ms")),
+                notes=dict(data.get("notes") or {}),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RecordingError(f"invalid session.json: {exc!r}") from exc
+
+
+def _opt_float(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+def _atomic_write_json(path: Path, data: Any) -> None:
+    """Write JSON via tmp + fsync + rename + dir fsync: readers see the old or the new file, never half."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(json.dumps(data, indent=1, sort_keys=True).encode())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+_fdatasync = getattr(os, "fdatasync", os.fsync)
+
+
+def _data_files(path: Path) -> list[Path]:
+    return sorted(path.glob(DATA_GLOB))
+
+
+def _open_append(path: Path) -> int:
+    return os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+
+
+def _data_name(n: int) -> str:
+    return f"frames-{n:05d}.dlrec"
+
+
+def _pack(header: dict[str, Any], payload: bytes = b"") -> bytes:
+    """One record: prefix + compact JSON header + payload."""
+    hb = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
+    if len(hb) > MAX_HEADER_BYTES:
+        raise InvalidRecordError(f"header of {len(hb)} bytes exceeds {MAX_HEADER_BYTES}")
+    lengths = _LENGTHS.pack(len(hb), len(payload))
+    crc = zlib.crc32(payload, zlib.crc32(hb, zlib.crc32(lengths)))
+    return RECORD_MAGIC + lengths + crc.to_bytes(4, "little") + hb + payload
+
+
+# One lock per events file, shared by a session's writer and by append_events(): whoever writes holds it,
+# so a failed write can cut its own partial record off without cutting anyone else's.
+_EVENT_LOCKS: dict[str, threading.Lock] = {}
+_EVENT_LOCKS_GUARD = threading.Lock()
+
+
+def _events_lock(path: Path) -> threading.Lock:
+    key = str(path.resolve())
+    with _EVENT_LOCKS_GUARD:
+        return _EVENT_LOCKS.setdefault(key, threading.Lock())
+
+
+def _write_durably(fd: int, data: bytes) -> None:
+    """Append data and fdatasync; on OSError cut the partial write off so the file ends on a whole record."""
+    size = os.fstat(fd).st_size
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        _fdatasync(fd)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, size)
+        raise
+
+
+@dataclass
+class _Scan:
+    """Valid records of one data file: offsets and lengths, plus where the valid part ends."""
+
+    offsets: array = field(default_factory=lambda: array("q"))
+    header_lens: array = field(default_factory=lambda: array("I"))
+    jpeg_lens: array = field(default_factory=lambda: array("I"))
+    end: int = 0  # byte offset just past the last valid record
+
+
+def _scan_file(f: Any, start: int = 0, scan: _Scan | None = None) -> _Scan:
+    """Read records from `start` until EOF or the first torn/corrupt one; extends `scan` in place."""
+    scan = scan or _Scan()
+    f.seek(start)
+    pos = start
+    psize = RECORD_PREFIX.size
+    while True:
+        prefix = f.read(psize)
+        if len(prefix) < psize:
+            break
+        magic, hl, jl, crc = RECORD_PREFIX.unpack(prefix)
+        if magic != RECORD_MAGIC or hl > MAX_HEADER_BYTES or jl > MAX_JPEG_BYTES:
+            break
+        body = f.read(hl + jl)
+        if len(body) < hl + jl or zlib.crc32(body, zlib.crc32(prefix[4:12])) != crc:
+            break
+        scan.offsets.append(pos)
+        scan.header_lens.append(hl)
+        scan.jpeg_lens.append(jl)
+        pos += psize + hl + jl
+    scan.end = pos
+    return scan
+
+
+def _read_events_file(path: Path, start: int = 0) -> tuple[list[StoredEvent], int, int]:
+    """Events of `path` from byte `start`: (events, end of the valid part, file size); [] if no file."""
+    if not path.exists():
+        return [], start, start
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        scan = _scan_file(f, start)
+        events = []
+        for off, hl in zip(scan.offsets, scan.header_lens, strict=True):
+            f.seek(off + RECORD_PREFIX.size)
+            raw = f.read(hl)
+            try:
+                events.append(StoredEvent.model_validate_json(raw))
+            except ValidationError as exc:  # CRC-valid but not an event: written by something else
+                raise RecordingError(f"{path}: record at byte {off} is not an event: {exc}") from exc
+    return events, scan.end, size
+
+
+def read_v1_deleted(path: str | os.PathLike[str]) -> frozenset[int]:
+    """Format 1's deletion marks (deleted.json); empty when there is none (format 2 keeps marks as events)."""
+    p = Path(path) / DELETED_FILE
+    try:
+        data = json.loads(p.read_bytes())
+    except FileNotFoundError:
+        return frozenset()
+    except (OSError, ValueError) as exc:
+        raise RecordingError(f"unreadable {p}: {exc}") from exc
+    marks = data.get("deleted") if isinstance(data, dict) else None
+    if not isinstance(marks, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in marks):
+        raise RecordingError(f"{p}: 'deleted' must be a list of integers")
+    return frozenset(marks)
+
+
+def replay_deleted(events: Iterable[Event], n_frames: int, initial: Iterable[int] = ()) -> frozenset[int]:
+    """The deleted frames after replaying delete/restore events in order over `initial` (format 1 marks)."""
+    deleted = {i for i in initial if 0 <= i < n_frames}
+    for ev in events:
+        if ev.kind not in (EventKind.DELETE, EventKind.RESTORE) or not ev.ranges:
+            continue
+        for a, b in ev.ranges:
+            span = range(a, min(b, n_frames))
+            if ev.kind == EventKind.DELETE:
+                deleted.update(span)
+            else:
+                deleted.difference_update(span)
+    return frozenset(deleted)
+
+
+def mark_events(
+    kind: EventKind,
+    indexes: Iterable[int],
+    n_frames: int,
+    *,
+    source: EventSource = EventSource.OPERATOR,
+    detail: str = "",
+) -> list[Event]:
+    """delete / restore events covering `indexes` (checked against 0..n_frames-1; InvalidRecordError)."""
+    if kind not in (EventKind.DELETE, EventKind.RESTORE):
+        raise InvalidRecordError(f"mark events are delete or restore, not {kind}")
+    checked = []
+    for i in indexes:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < n_frames:
+            raise InvalidRecordError(f"frame index {i!r} is not in 0..{n_frames - 1}")
+        checked.append(int(i))
+    return [
+        Event(kind=kind, source=source, ranges=chunk, detail=detail)
+        for chunk in chunk_ranges(to_ranges(checked))
+    ]
+
+
+def append_events(path: str | os.PathLike[str], events: Sequence[Event], *, wall_time: float) -> None:
+    """Append events (server-made: no segment) to a session durably, in one write; for sessions no writer
+    has open (a stopped session). Safe to call from many threads at once."""
+    p = Path(path)
+    read_meta(p)  # SessionNotFoundError before creating anything
+    data = b"".join(_pack(_stored_event(ev, wall_time, None)) for ev in events)
+    target = p / EVENTS_FILE
+    with _events_lock(target):
+        fd = _open_append(target)
+        try:
+            _write_durably(fd, data)
+        finally:
+            os.close(fd)
+
+
+def _mark(path: str | os.PathLike[str], kind: EventKind, indexes: Iterable[int]) -> frozenset[int]:
+    with SessionReader(path) as reader:
+        events = mark_events(kind, indexes, len(reader))
+
+    append_events(path, events, wall_time=time.time())
+    with SessionReader(path) as reader:
+        return reader.deleted
+
+
+def mark_deleted(path: str | os.PathLike[str], indexes: Iterable[int]) -> frozenset[int]:
+    """Mark frames deleted (restorable; the data stays): one durable event. Returns the full set of marks."""
+    return _mark(path, EventKind.DELETE, indexes)
+
+
+def restore(path: str | os.PathLike[str], indexes: Iterable[int]) -> frozenset[int]:
+    """Take deletion marks back: one durable event. Returns the remaining set of marks."""
+    return _mark(path, EventKind.RESTORE, indexes)
+
+
+def _stored_event(ev: Event, wall_time: float, segment: str | None) -> dict[str, Any]:
+    if not math.isfinite(wall_time):
+        raise InvalidRecordError(f"wall_time must be finite, got {wall_time}")
+    out = ev.model_dump(mode="json", exclude_none=True, exclude_defaults=False)
+    out["wall_time"] = wall_time
+    if segment is not None:
+        out["segment"] = segment
+    return out
+
+
+def read_meta(path: str | os.PathLike[str]) -> SessionMeta:
+    """Read session.json of a session folder."""
+    p = Path(path) / META_FILE
+    try:
+        return SessionMeta.from_json(json.loads(p.read_bytes()))
+    except FileNotFoundError as exc:
+        raise SessionNotFoundError(f"no session at {p.parent} (missing {META_FILE})") from exc
+    except (ValueError, AttributeError) as exc:
+        raise RecordingError(f"unreadable {p}: {exc}") from exc
+
+
+def write_meta(path: str | os.PathLike[str], meta: SessionMeta) -> None:
+    """Replace session.json atomically (e.g. to record the final mode or notes)."""
+    p = Path(path)
+    if not (p / META_FILE).exists():
+        raise SessionNotFoundError(f"no session at {p}")
+    _atomic_write_json(p / META_FILE, meta.to_json())
+
+
+class SessionWriter:
+    """Appends frames and events to one session folder.
+
+    Thread-safe for the server's group commit: one thread appends (memory only, no syscall) while another
+    calls sync(), which writes the batch and fdatasyncs it. Records appended before a sync() began are
+    durable when it returns.
+    """
+
+    def __init__(self, path: Path, meta: SessionMeta, file_no: int, count: int, *, file_bytes: int) -> None:
+        """Use SessionWriter.create() or SessionWriter.open()."""
+        self.path = path
+        self.meta = meta
+        self.file_bytes = file_bytes
+        self._file_no = file_no
+        self._fd = _open_append(path / _data_name(file_no))
+        self._events_fd = _open_append(path / EVENTS_FILE)
+        self._events_lock = _events_lock(path / EVENTS_FILE)
+        self._file_size = os.fstat(self._fd).st_size
+        self._count = count
+        self._durable = count
+        self._buf: list[bytes] = []
+        self._buf_count = 0
+        self._ebuf: list[bytes] = []
+        self._events = 0
+        self._last_seq: dict[str, int] = {}
+        self._last_eseq: dict[str, int] = {}
+        self._buf_lock = threading.Lock()
+        self._io_lock = threading.Lock()
+        self._closed = False
+
+    @classmethod
+    def create(
+        cls, path: str | os.PathLike[str], meta: SessionMeta, *, file_bytes: int = DEFAULT_FILE_BYTES
+    ) -> SessionWriter:
+        """Start a new session in `path` (created if missing; must not hold a session already)."""
+        p = Path(path)
+        if (p / META_FILE).exists():
+            raise SessionExistsError(f"{p} already holds a session")
+        p.mkdir(parents=True, exist_ok=True)
+        _atomic_write_json(p / META_FILE, meta.to_json())
+        writer = cls(p, meta, 0, 0, file_bytes=file_bytes)
+        _fsync_dir(p)
+        return writer
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], *, file_bytes: int = DEFAULT_FILE_BYTES) -> SessionWriter:
+        """Resume appending to an existing session, truncating torn tails left by a crash.
+
+        A format-1 session is upgraded in place: its session.json says format 2 from now on (format-1
+        frame records read as format 2; its deleted.json stays the initial set of marks)."""
+        p = Path(path)
+        meta = read_meta(p)
+        files = _data_files(p)
+        count = 0
+        last_seq: dict[str, int] = {}
+        for fp in files:
+            with open(fp, "rb") as f:
+                scan = _scan_file(f)
+                for off, hl in zip(scan.offsets, scan.header_lens, strict=True):
+                    f.seek(off + RECORD_PREFIX.size)
+                    h = json.loads(f.read(hl))
+                    last_seq[h["segment"]] = h["seq"]
+            count += len(scan.offsets)
+            if fp.stat().st_size > scan.end:
+                os.truncate(fp, scan.end)
+        events, end, size = _read_events_file(p / EVENTS_FILE)
+        if size > end:
+            os.truncate(p / EVENTS_FILE, end)
+        file_no = int(files[-1].name[7:12]) if files else 0
+        write_meta(p, meta)  # format_version: FORMAT_VERSION
+        writer = cls(p, meta, file_no, count, file_bytes=file_bytes)
+        writer._last_seq = last_seq
+        writer._events = len(events)
+        for ev in events:
+            if ev.segment is not None and ev.eseq is not None:
+                writer._last_eseq[ev.segment] = max(ev.eseq, writer._last_eseq.get(ev.segment, -1))
+        _fdatasync(writer._fd)
+        return writer
+
+    @property
+    def count(self) -> int:
+        """Frames appended so far (durable or not)."""
+        return self._count
+
+    @property
+    def durable(self) -> int:
+        """Frames made durable by sync() so far: indexes 0..durable-1 survive a crash."""
+        return self._durable
+
+    @property
+    def event_count(self) -> int:
+        """Events appended so far by this writer or found when it opened (durable or not)."""
+        return self._events
+
+    def last_seq(self, segment: str) -> int | None:
+        """The last seq appended for a segment (None if none): the server's dedup key."""
+        return self._last_seq.get(segment)
+
+    def last_eseq(self, segment: str) -> int | None:
+        """The last car event number appended for a segment (None if none): the events' dedup key."""
+        return self._last_eseq.get(segment)
+
+    def append(self, header: FrameHeader, jpeg: bytes, *, segment: str, wall_time: float) -> int:
+        """Buffer one frame (not durable until sync()); returns its index. Raises InvalidRecordError."""
+        if self._closed:
+            raise WriterClosedError(f"writer for {self.path} is closed")
+        if not isinstance(header, FrameHeader):
+            raise InvalidRecordError(f"a frame is a FrameHeader, not {type(header).__name__}")
+        if not isinstance(segment, str) or not 0 < len(segment) <= 128:
+            raise InvalidRecordError("segment must be a string of 1 to 128 characters")
+        if (
+            isinstance(wall_time, bool)
+            or not isinstance(wall_time, (int, float))
+            or not math.isfinite(wall_time)
+        ):
+            raise InvalidRecordError(f"wall_time must be a finite number, got {wall_time!r}")
+        if not isinstance(jpeg, (bytes, bytearray, memoryview)):
+            raise InvalidRecordError("jpeg must be bytes")
+        jpeg = bytes(jpeg)
+        if len(jpeg) > MAX_JPEG_BYTES:
+            raise InvalidRecordError(f"jpeg of {len(jpeg)} bytes exceeds {MAX_JPEG_BYTES}")
+        last = self._last_seq.get(segment)
+        if last is not None and header.seq <= last:
+            raise InvalidRecordError(f"seq {header.seq} not increasing in segment {segment!r} (last {last})")
+        stored = header.model_dump(mode="json", exclude_none=True)
+        stored["segment"] = segment
+        stored["wall_time"] = float(wall_time)
+        rec = _pack(stored, jpeg)
+        with self._buf_lock:
+            self._buf.append(rec)
+            self._buf_count += 1
+            index = self._count
+            self._count += 1
+            self._last_seq[segment] = header.seq
+        return index
+
+    def append_event(self, event: Event, *, wall_time: float, segment: str | None = None) -> bool:
+        """Buffer one event (durable at the next sync()). A car event (segment and eseq given) whose eseq
+        is not after the last one of its segment is a resend: it is not stored again and False returned."""
+        if self._closed:
+            raise WriterClosedError(f"writer for {self.path} is closed")
+        if not isinstance(event, Event):
+            raise InvalidRecordError(f"an event is an Event, not {type(event).__name__}")
+        rec = _pack(_stored_event(event, wall_time, segment))
+        with self._buf_lock:
+            if segment is not None and event.eseq is not None:
+                last = self._last_eseq.get(segment)
+                if last is not None and event.eseq <= last:
+                    return False
+                self._last_eseq[segment] = event.eseq
+            self._ebuf.append(rec)
+            self._events += 1
+        return True
+
+    def sync(self) -> int:
+        """Write everything appended so far and fdatasync it; returns `durable` (frames 0..n-1 are safe).
+
+        An OSError (disk full) leaves each file ending on a whole record and the batch buffered for a retry.
+        """
+        with self._io_lock:
+            if self._closed:
+                raise WriterClosedError(f"writer for {self.path} is closed")
+            with self._buf_lock:
+                buf, n, ebuf = self._buf, self._buf_count, self._ebuf
+                self._buf, self._buf_count, self._ebuf = [], 0, []
+            try:
+                if ebuf:
+                    with self._events_lock:
+                        _write_durably(self._events_fd, b"".join(ebuf))
+                    ebuf = []
+                if buf:
+                    batch = b"".join(buf)
+                    _write_durably(self._fd, batch)
+                    self._file_size += len(batch)
+                    self._durable += n
+                    buf = []
+                    if self._file_size >= self.file_bytes:
+                        self._roll()
+            except OSError:
+                # (disk full, I/O error) keep what was not written for the next sync, in order
+                with self._buf_lock:
+                    self._buf[:0] = buf
+                    self._buf_count += len(buf)
+                    self._ebuf[:0] = ebuf
+                raise
+            return self._durable
+
+    def _roll(self) -> None:
+        os.close(self._fd)
+        self._file_no += 1
+        self._fd = _open_append(self.path / _data_name(self._file_no))
+        self._file_size = 0
+        _fsync_dir(self.path)
+
+    def close(self) -> None:
+        """sync() and release the files; safe to call twice."""
+        if self._closed:
+            return
+        self.sync()
+        with self._io_lock:
+            self._closed = True
+            os.close(self._fd)
+            os.close(self._events_fd)
+
+    def __enter__(self) -> SessionWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SessionReader:
+    """Random access to a session's durable frames and its events; ignores (never raises on) a torn tail.
+
+    A reader of a session that is still being written sees the records synced when it opened; refresh()
+    picks up later ones. `deleted` is derived from the events (and a format-1 deleted.json).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.meta = read_meta(self.path)
+        self._v1_deleted = read_v1_deleted(self.path)
+        self.deleted: frozenset[int] = frozenset()
+        self._events: list[StoredEvent] = []
+        self._events_end = 0
+        self._files: list[Path] = []
+        self._fds: list[int] = []
+        self._scans: list[_Scan] = []
+        self._file_of = array("H")
+        self._offsets = array("q")
+        self._hls = array("I")
+        self._jls = array("I")
+        self.torn_bytes = 0  # bytes past the valid records (torn tails), summed over the data files
+        self.refresh()
+
+    def refresh(self) -> int:
+        """Pick up frames and events synced since opening and re-derive the deletion marks; returns len()."""
+        for fp in _data_files(self.path)[len(self._files) :]:
+            self._files.append(fp)
+            self._fds.append(os.open(fp, os.O_RDONLY))
+            self._scans.append(_Scan())
+        torn = 0
+        for k, fp in enumerate(self._files):
+            scan = self._scans[k]
+            size = os.fstat(self._fds[k]).st_size
+            if size > scan.end:
+                before = len(scan.offsets)
+                with open(fp, "rb") as f:
+                    _scan_file(f, scan.end, scan)
+                new = len(scan.offsets) - before
+                self._file_of.extend([k] * new)
+                self._offsets.extend(scan.offsets[before:])
+                self._hls.extend(scan.header_lens[before:])
+                self._jls.extend(scan.jpeg_lens[before:])
+            torn += size - scan.end
+        events, self._events_end, size = _read_events_file(self.path / EVENTS_FILE, self._events_end)
+        self._events.extend(events)
+        self.torn_bytes = torn + size - self._events_end
+        self.deleted = replay_deleted(self._events, len(self._offsets), self._v1_deleted)
+        return len(self._offsets)
+
+    def __len__(self) -> int:
+        return len(self._offsets)
+
+    def events(self) -> list[StoredEvent]:
+        """Every durable event of the session, in the order stored."""
+        return list(self._events)
+
+    def _index(self, i: int) -> int:
+        n = len(self._offsets)
+        j = i + n if i < 0 else i
+        if not 0 <= j < n:
+            raise IndexError(f"frame {i} out of range (session has {n})")
+        return j
+
+    def _read(self, j: int, header: bool, jpeg: bool) -> tuple[dict[str, Any], bytes]:
+        fd, off, hl, jl = self._fds[self._file_of[j]], self._offsets[j], self._hls[j], self._jls[j]
+        start = off + RECORD_PREFIX.size
+        h = json.loads(os.pread(fd, hl, start)) if header else {}
+        data = os.pread(fd, jl, start + hl) if jpeg else b""
+        return h, data
+
+    def header(self, i: int) -> dict[str, Any]:
+        """The stored JSON header of frame i (telemetry without the JPEG)."""
+        return self._read(self._index(i), True, False)[0]
+
+    def jpeg(self, i: int) -> bytes:
+        """The JPEG bytes of frame i, exactly as received."""
+        return self._read(self._index(i), False, True)[1]
+
+    def record(self, i: int, *, with_jpeg: bool = True) -> FrameRecord:
+        """Frame i as a FrameRecord; with_jpeg=False reads only its telemetry (jpeg is then b"")."""
+        j = self._index(i)
+        h, data = self._read(j, True, with_jpeg)
+        try:
+            return FrameRecord.model_validate({**h, "index": j, "jpeg": data})
+        except ValidationError as exc:
+            raise RecordingError(f"{self.path}: frame {j} does not fit the schema: {exc}") from exc
+
+    def __getitem__(self, i: int) -> FrameRecord:
+        return self.record(i)
+
+    def __iter__(self) -> Iterator[FrameRecord]:
+        for j in range(len(self._offsets)):
+            yield self[j]
+
+    def telemetry(self) -> dict[str, np.ndarray]:
+        """Columns of all frames (no JPEG), one per StoredFrame field: floats (NaN = unknown), ints, objects,
+        pose as pose_x / pose_y / pose_yaw; plus index and deleted."""
+        headers = [self._read(j, True, False)[0] for j in range(len(self._offsets))]
+        n = len(headers)
+        cols: dict[str, np.ndarray] = {
+            "index": np.arange(n, dtype=np.int64),
+            "deleted": np.array([j in self.deleted for j in range(n)], dtype=bool),
+        }
+        for name, kind in _COLUMNS.items():
+            if kind == "float":
+                cols[name] = np.array([h.get(name, math.nan) for h in headers], dtype=np.float64)
+            elif kind == "int":
+                cols[name] = np.array([h[name] for h in headers], dtype=np.int64)
+            elif kind == "pose":
+                nan3 = (math.nan,) * 3
+                pose = np.array([h.get(name) or nan3 for h in headers], dtype=np.float64).reshape(n, 3)
+                cols[f"{name}_x"], cols[f"{name}_y"], cols[f"{name}_yaw"] = pose[:, 0], pose[:, 1], pose[:, 2]
+            else:
+                cols[name] = np.array([h.get(name) for h in headers], dtype=object)
+        return cols
+
+    def close(self) -> None:
+        for fd in self._fds:
+            os.close(fd)
+        self._fds, self._files, self._scans = [], [], []
+        self._file_of, self._offsets, self._hls, self._jls = array("H"), array("q"), array("I"), array("I")
+
+    def __enter__(self) -> SessionReader:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

@@ -1,0 +1,174 @@
+"""The simulated car behind the CarBackend interface, its clocks, and `make_sim` for a car process.
+
+Virtual time (`VirtualClock`): `now()` is sim time and `sleep_until(t)` steps the physics to t, so the drive
+loop runs as fast as the CPU allows. Real time (`SimBackend(..., realtime=True)`): every read/apply first
+advances the physics to the wall clock, and capture times are on that clock (RealClock), as on a real car.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, replace
+
+from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.types import Clock, Command, Observation, RealClock
+from drivelab.sim.config import SimConfig
+from drivelab.sim.errors import SimError
+from drivelab.sim.events import LapEvent, SimEvent
+from drivelab.sim.teacher import SpeedPlan, Teacher
+from drivelab.sim.world import Simulator
+
+log = logging.getLogger(__name__)
+
+MAX_CATCH_UP_S = 2.0  # real time: a larger lag behind the wall clock pauses the world instead
+
+
+class SimClosedError(SimError):
+    """The simulated car was closed; it reads no more frames."""
+
+
+class VirtualClock:
+    """Clock whose time is the simulator's: sleeping steps the physics instead of waiting."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim = sim
+
+    def now(self) -> float:
+        return self.sim.time
+
+    def sleep_until(self, t: float) -> None:
+        self.sim.step_to(t)
+
+
+class SimBackend:
+    """CarBackend of the simulated car: renders frames, queues commands into the actuator delay."""
+
+    def __init__(self, sim: Simulator, *, realtime: bool = False, clock: Clock | None = None) -> None:
+        self.sim = sim
+        self.realtime = realtime
+        if realtime:
+            self.clock: Clock = clock or RealClock()
+            self._origin = self.clock.now() - sim.time  # capture time = origin + sim time
+        else:
+            self.clock = clock or VirtualClock(sim)
+            self._origin = 0.0
+        self._seq = 0
+        self._closed = False
+        self._lock = threading.Lock()  # real time: the link thread may stop() while the loop reads
+
+    def _sync(self) -> None:
+        if not self.realtime:
+            return
+        target = self.clock.now() - self._origin
+        lag = target - self.sim.time
+        if lag > MAX_CATCH_UP_S:
+            # A stall (a suspended laptop, a debugger): the world pauses instead of replaying it in one go.
+            log.warning("simulator %.1f s behind the wall clock: pausing the world over the gap", lag)
+            self._origin += lag - self.sim.params.dt
+            target = self.clock.now() - self._origin
+        self.sim.step_to(target)
+
+    def read(self) -> Observation:
+        """Render the frame at the current sim time; capture_time is sim time (real time: the wall clock)."""
+        with self._lock:
+            if self._closed:
+                raise SimClosedError("the simulated car is closed")
+            self._sync()
+            image = self.sim.render()
+            self._seq += 1
+            self.sim.frame_seq = self._seq
+            return Observation(image, self._origin + self.sim.time, self._seq, speed=self.sim.car.v)
+
+    def apply(self, command: Command) -> Command:
+        """Queue the clamped command into the actuator transport delay; returns it."""
+        with self._lock:
+            self._sync()
+            return self.sim.actuate(command)
+
+    def stop(self) -> None:
+        """Throttle 0 and steering centred at once, bypassing the transport delay."""
+        with self._lock:
+            self.sim.stop_now()
+
+    def reset(self, progress: float | None = None) -> None:
+        """Operator reset: the car at rest on the centreline (at `progress` m, or the nearest point)."""
+        with self._lock:
+            self.sim.reset(progress)
+
+    def close(self) -> None:
+        with self._lock:
+            self.sim.stop_now()
+            self._closed = True
+
+    def to_sim_time(self, t: float) -> float:
+        """Sim time of a capture/clock time of this backend."""
+        return t - self._origin
+
+    def drain_events(self) -> list[Event]:
+        """Lap and infraction events since the last call (source sim), on this backend's capture clock."""
+        with self._lock:
+            events = self.sim.drain_events()
+        return [sim_event_to_event(replace(e, time=e.time + self._origin)) for e in events]
+
+    def pose(self) -> tuple[float, float, float]:
+        """Ground-truth pose (x m, y m, yaw rad), for the frame header (a pilot never sees it)."""
+        car = self.sim.car
+        return (car.x, car.y, car.yaw)
+
+
+def sim_event_to_event(ev: SimEvent) -> Event:
+    """A simulator lap or infraction as the shared session event (source sim, ground truth)."""
+    if isinstance(ev, LapEvent):
+        return Event(
+            kind=EventKind.LAP,
+            source=EventSource.SIM,
+            time=ev.time,
+            seq=ev.seq,
+            lap=ev.lap,
+            lap_time_s=ev.lap_time,
+            position=(ev.x, ev.y),
+            data={"infractions": ev.infractions},
+        )
+    return Event(
+        kind=EventKind.INFRACTION,
+        source=EventSource.SIM,
+        time=ev.time,
+        seq=ev.seq,
+        lap=ev.lap,
+        position=(ev.x, ev.y),
+        detail=ev.kind,
+        data={"progress": ev.progress, "lateral": ev.lateral},
+    )
+
+
+@dataclass
+class SimCar:
+    """What a car process needs to run the simulated car: world, backend, the clock to drive with, teacher."""
+
+    sim: Simulator
+    backend: SimBackend
+    clock: Clock
+    teacher: Teacher
+
+    def drain_events(self) -> list[Event]:
+        return self.backend.drain_events()
+
+
+def make_sim(
+    config: SimConfig | None = None,
+    *,
+    realtime: bool = False,
+    speed: SpeedPlan | str = "fast",
+    predictive: bool = False,
+    latency_s: float = 0.024,
+) -> SimCar:
+    """A simulated car: virtual time by default, real time (wall clock) with `realtime=True`.
+
+    `latency_s` is the teacher's expected capture -> apply time (compute + artificial delay), for its
+    predictive option; `teacher.set_latency()` again when the delay changes.
+    """
+    sim = Simulator(config or SimConfig())
+    backend = SimBackend(sim, realtime=realtime)
+    teacher = Teacher(sim, speed, predictive=predictive, latency_s=latency_s)
+    return SimCar(sim, backend, backend.clock, teacher)

@@ -1,0 +1,7 @@
+"""Where the data fixtures written by other tools lie (tests/fixtures/README.md): inside the repository."""
+
+from pathlib import Path
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+DONKEY_TUB_V2 = FIXTURES / "donkey-tub-v2"  # written by donkeycar 5.3
+RECORDING_V1 = FIXTURES / "recording-v1"  # written by drivelab's first landing (recording format 1)
