@@ -35,6 +35,7 @@ from websockets.asyncio.client import connect
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from drivelab.core.viewer import decode_viewer_frame  # noqa: E402
 from tests.wire_car import WireCar  # noqa: E402
 
 HZ = 20.0
@@ -118,11 +119,10 @@ class Viewer:
             async for msg in ws:
                 if isinstance(msg, bytes):
                     now = time.monotonic()
-                    n = int.from_bytes(msg[:4], "big")
-                    head = json.loads(msg[4 : 4 + n])
+                    head, _ = decode_viewer_frame(msg)
                     if self.recording:
                         self.frames += 1
-                        self.latencies_ms.append((now - head["capture_time"]) * 1e3)
+                        self.latencies_ms.append((now - head.capture_time) * 1e3)
 
 
 async def drive_car(car: WireCar, jpeg: bytes, t_end: float, counter: list[int]) -> int:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
-import json
 import logging
 import secrets
 import time
@@ -20,6 +19,7 @@ from dataclasses import dataclass, field
 from drivelab.core import wire
 from drivelab.core.errors import ConflictError, DrivelabError
 from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.viewer import CarsMessage, encode_viewer_message
 from server.live import LiveFrame, ViewerSink
 from server.recorder import Recorder
 
@@ -338,12 +338,8 @@ class CarHub:
     def cars_message(self) -> str:
         from server.models import car_public
 
-        return json.dumps(
-            {
-                "type": "cars",
-                "cars": [car_public(self, link).model_dump(mode="json") for link in self.cars.values()],
-            }
-        )
+        cars = [car_public(self, link) for link in self.cars.values()]
+        return encode_viewer_message(CarsMessage(cars=cars))
 
     def broadcast_cars(self) -> None:
         """Send viewers the car list soon: changes within CARS_COALESCE_S go out as one message."""

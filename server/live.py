@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import time
-from typing import Any, Protocol
+from typing import Protocol
 
 from drivelab.core import wire
 from drivelab.core.events import Event
+from drivelab.core.viewer import ViewerFrame, encode_viewer_frame
 
 
 class LiveFrame:
@@ -26,32 +26,20 @@ class LiveFrame:
         self.fps = fps
         self._message: bytes | None = None
 
-    def telemetry(self) -> dict[str, Any]:
-        h = self.header
-        return {
-            "car_id": self.car_id,
-            "seq": h.seq,
-            "capture_time": h.capture_time,
-            "steering": h.steering,
-            "throttle": h.throttle,
-            "pilot_steering": h.pilot_steering,
-            "pilot_throttle": h.pilot_throttle,
-            "label": h.label,
-            "mode": h.mode,
-            "speed": h.speed,
-            "pose": h.pose,
-            "compute_ms": h.compute_ms,
-            "latency_ms": h.latency_ms,
-            "fps": round(self.fps, 2),
-            "recording_frames": self.recording_frames,
-            "server_time": self.received,
-        }
+    def viewer_frame(self) -> ViewerFrame:
+        """The header the dashboard gets: the car's frame header plus the server's view of it."""
+        return ViewerFrame(
+            **self.header.model_dump(),
+            car_id=self.car_id,
+            fps=round(self.fps, 2),
+            recording_frames=self.recording_frames,
+            server_time=self.received,
+        )
 
     def viewer_message(self) -> bytes:
-        """4-byte big-endian header length + JSON header {"type": "frame", ...telemetry} + JPEG."""
+        """The binary live-frame message (drivelab.core.viewer framing)."""
         if self._message is None:
-            head = json.dumps({"type": "frame", **self.telemetry()}, separators=(",", ":")).encode()
-            self._message = len(head).to_bytes(4, "big") + head + self.jpeg
+            self._message = encode_viewer_frame(self.viewer_frame(), self.jpeg)
         return self._message
 
 

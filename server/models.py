@@ -1,4 +1,4 @@
-"""REST models: one per role (Create for request bodies, Public for responses), shared with the viewer."""
+"""REST models: one per role (Create for request bodies, Public for responses); CarPublic is the viewer's."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivelab.core.events import Range, StoredEvent
 from drivelab.core.recording import FrameRecord, StoredFrame
+from drivelab.core.viewer import CarPublic, RecordingPublic
 from drivelab.core.wire import Ident
 from server.db import SessionRow
 
@@ -18,32 +19,6 @@ if TYPE_CHECKING:
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
     version: str
-
-
-class RecordingPublic(BaseModel):
-    session_id: str
-    frames: int
-
-
-class CarPublic(BaseModel):
-    """A car as the dashboard sees it."""
-
-    car_id: str
-    connected: bool
-    backend: str
-    mode: str | None
-    model_id: str | None
-    throttle: float | None
-    steering_trim: float | None
-    artificial_delay_ms: float | None
-    armed: bool | None
-    estopped: bool | None
-    stop_reason: str | None  # why the car is stopped, as it reports it ("estop", "watchdog", ...)
-    recording: RecordingPublic | None
-    last_seq: int | None
-    fps: float
-    latency_ms: float | None
-    last_seen: float | None  # unix seconds
 
 
 def car_public(hub: CarHub, link: CarLink) -> CarPublic:

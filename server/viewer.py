@@ -1,58 +1,49 @@
-"""The dashboard websocket `/ws/viewer?token=<operator token>`: latest frames, telemetry and car lists out,
-driving and e-stop in. A slow viewer skips frames; a car is never blocked by a viewer.
-
-Server -> browser: text `cars` and `telemetry` JSON; binary frames = 4-byte big-endian header length +
-JSON header {"type": "frame", "car_id", "seq", ...telemetry} + JPEG bytes.
-Browser -> server: {"type": "drive", "car_id", "steering", "throttle"} and {"type": "estop", "car_id"}.
-A refused browser message is answered with text {"type": "error", "detail"} (the socket stays open).
+"""The dashboard websocket `/ws/viewer?token=<operator token>`: latest frames, car lists and events out,
+driving and e-stop in (messages: drivelab.core.viewer). A slow viewer skips frames; a car is never blocked
+by a viewer. A refused browser message is answered with an `error` message; the socket stays open, so a
+dashboard bug never cuts the operator off the e-stop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
-import math
-import time
-from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
 
 from drivelab.core import wire
-from drivelab.core.errors import DrivelabError
-from drivelab.core.events import Event, event_json
-from server.auth import AuthError
+from drivelab.core.errors import AuthError
+from drivelab.core.events import Event
+from drivelab.core.viewer import (
+    VIEWER_MESSAGE_TYPES,
+    DriveMessage,
+    ErrorMessage,
+    EventMessage,
+    decode_viewer_message,
+    encode_viewer_message,
+)
 from server.hub import CarHub, CarNotConnected
 from server.live import LiveFrame
 
 log = logging.getLogger(__name__)
 
-# The one list of viewer message types; web/js mirrors it and a test fails if the two drift.
-VIEWER_SERVER_TYPES: tuple[str, ...] = ("cars", "telemetry", "frame", "event", "error")
-VIEWER_CLIENT_TYPES: tuple[str, ...] = ("drive", "estop")
-VIEWER_MESSAGE_TYPES: tuple[str, ...] = VIEWER_SERVER_TYPES + VIEWER_CLIENT_TYPES
-MAX_VIEWER_MESSAGE = 4096
+__all__ = ["VIEWER_MESSAGE_TYPES", "Viewer", "viewer_endpoint"]
+
 MAX_PENDING_ERRORS = 8
 MAX_PENDING_EVENTS = 256
-
-
-class ViewerMessageError(DrivelabError, ValueError):
-    """A browser message that cannot be accepted."""
 
 
 class Viewer:
     """One dashboard connection: per-car latest frame slots plus the latest car list, sent by one task."""
 
-    def __init__(self, ws: WebSocket, telemetry_hz: float) -> None:
+    def __init__(self, ws: WebSocket) -> None:
         self.ws = ws
         self._frames: dict[str, LiveFrame] = {}
         self._cars: str | None = None
         self._errors: list[str] = []
         self._events: list[str] = []
         self._wake = asyncio.Event()
-        self._telemetry_period = 1.0 / telemetry_hz
-        self._telemetry_sent: dict[str, float] = {}
         self.skipped = 0
 
     def offer_frame(self, frame: LiveFrame) -> None:
@@ -69,13 +60,13 @@ class Viewer:
     def offer_event(self, car_id: str, event: Event) -> None:
         """Queue a session event for the browser (the last few hundred: a flood must not grow memory)."""
         if len(self._events) < MAX_PENDING_EVENTS:
-            self._events.append(json.dumps({"type": "event", "car_id": car_id, "event": event_json(event)}))
+            self._events.append(encode_viewer_message(EventMessage(car_id=car_id, event=event)))
             self._wake.set()
 
     def offer_error(self, detail: str) -> None:
         """Tell the browser why its message was refused (the last few only: a buggy page may flood)."""
         if len(self._errors) < MAX_PENDING_ERRORS:
-            self._errors.append(json.dumps({"type": "error", "detail": detail}))
+            self._errors.append(encode_viewer_message(ErrorMessage(detail=detail)))
             self._wake.set()
 
     async def run_sender(self) -> None:
@@ -93,32 +84,6 @@ class Viewer:
                 car_id = next(iter(self._frames))
                 frame = self._frames.pop(car_id)
                 await self.ws.send_bytes(frame.viewer_message())
-                now = time.monotonic()
-                if now - self._telemetry_sent.get(car_id, -math.inf) >= self._telemetry_period:
-                    self._telemetry_sent[car_id] = now
-                    await self.ws.send_text(json.dumps({"type": "telemetry", **frame.telemetry()}))
-
-
-def parse_viewer_message(text: str) -> dict[str, Any]:
-    """Validate a browser message; raises ViewerMessageError with a reason."""
-    if len(text) > MAX_VIEWER_MESSAGE:
-        raise ViewerMessageError("message too large")
-    try:
-        msg = json.loads(text)
-    except ValueError as exc:
-        raise ViewerMessageError(f"not JSON: {exc}") from exc
-    if not isinstance(msg, dict) or msg.get("type") not in VIEWER_CLIENT_TYPES:
-        raise ViewerMessageError(
-            f"unknown message type {msg.get('type') if isinstance(msg, dict) else msg!r}"
-        )
-    if not isinstance(msg.get("car_id"), str):
-        raise ViewerMessageError("car_id must be a string")
-    if msg["type"] == "drive":
-        for k in ("steering", "throttle"):
-            v = msg.get(k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 1:
-                raise ViewerMessageError(f"{k} must be a finite number in [-1, 1]")
-    return msg
 
 
 async def viewer_endpoint(ws: WebSocket) -> None:
@@ -131,7 +96,7 @@ async def viewer_endpoint(ws: WebSocket) -> None:
         log.warning("viewer socket refused: %s", exc)
         await ws.close(wire.CLOSE_AUTH, str(exc))
         return
-    viewer = Viewer(ws, ws.app.state.settings.viewer_telemetry_hz)
+    viewer = Viewer(ws)
     viewer.offer_cars(hub.cars_message())
     hub.viewers.add(viewer)
     sender = asyncio.create_task(viewer.run_sender())
@@ -140,20 +105,17 @@ async def viewer_endpoint(ws: WebSocket) -> None:
             event = await ws.receive()
             if event["type"] == "websocket.disconnect":
                 break
-            text = event.get("text")
             try:
-                if text is None:
-                    raise ViewerMessageError("binary messages are not accepted from viewers")
-                msg = parse_viewer_message(text)
-            except ViewerMessageError as exc:
+                msg = decode_viewer_message(event["bytes"] if event.get("text") is None else event["text"])
+            except (wire.WireError, KeyError, TypeError) as exc:
                 log.warning("viewer message refused: %s", exc)
-                viewer.offer_error(str(exc))
+                viewer.offer_error(str(exc) if isinstance(exc, wire.WireError) else "unreadable message")
                 continue  # a dashboard bug must not cut the operator off the e-stop
-            if msg["type"] == "drive":
-                hub.drive(msg["car_id"], float(msg["steering"]), float(msg["throttle"]))
+            if isinstance(msg, DriveMessage):
+                hub.drive(msg.car_id, msg.steering, msg.throttle)
             else:
                 try:
-                    hub.post_command(msg["car_id"], wire.EStop())
+                    hub.post_command(msg.car_id, wire.EStop())
                 except CarNotConnected as exc:
                     viewer.offer_error(f"e-stop not delivered: {exc}")  # the operator must know
     except (WebSocketDisconnect, RuntimeError):

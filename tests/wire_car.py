@@ -1,6 +1,7 @@
 """A minimal car speaking drivelab.core.wire with pre-encoded JPEGs: for integration tests and the ingest
 benchmark (no drive loop, no rendering). It answers every command with an ack and applies the state
-change a real car would report (mode, throttle, e-stop, arm, recording).
+change a real car would report (mode, throttle, e-stop, arm, recording). It sends events numbered like
+the car agent's (eseq 1, 2, ... per boot) and records the server's event_ack.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from drivelab.core import wire
+from drivelab.core.events import Event, EventKind, EventSource
 
 
 @dataclass
@@ -46,6 +48,9 @@ class WireCar:
         )
     )
     acked_seq: int | None = None
+    acked_eseq: int | None = None  # the highest eseq an event_ack of this boot has covered
+    last_eseq: int = 0  # the eseq of the last event this boot numbered (the car agent starts at 1)
+    events: dict[int, Event] = field(default_factory=dict)  # eseq -> every event sent, by number
     heartbeats: int = 0
     last_heartbeat: float | None = None
     commands: list[ReceivedCommand] = field(default_factory=list)
@@ -55,6 +60,7 @@ class WireCar:
     ws: ClientConnection | None = None
     _rx: asyncio.Task[None] | None = None
     _acked: asyncio.Event = field(default_factory=asyncio.Event)
+    _event_acked: asyncio.Event = field(default_factory=asyncio.Event)
     _got_command: asyncio.Event = field(default_factory=asyncio.Event)
     _heartbeat: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -102,6 +108,37 @@ class WireCar:
         )
         assert self.ws is not None
         await self.ws.send(wire.encode_frame(header, jpeg))
+
+    async def send_event(
+        self,
+        kind: EventKind | str,
+        *,
+        source: EventSource | str = EventSource.CAR,
+        eseq: int | None = None,
+        **fields: object,
+    ) -> int:
+        """Number (the next eseq of this boot, from 1 like the car agent), build and send one event;
+        returns its eseq. `fields` are Event fields (seq, lap, lap_time_s, position, detail, data, ...);
+        eseq= sends it under a number given instead (a car's resend), leaving the numbering alone."""
+        if eseq is None:
+            self.last_eseq += 1
+            eseq = self.last_eseq
+        event = Event.model_validate({"kind": kind, "source": source, "eseq": eseq, **fields})
+        self.events.setdefault(eseq, event)
+        await self.send_event_message(event)
+        return eseq
+
+    async def send_event_message(self, event: Event) -> None:
+        """Send an Event exactly as given (its eseq included): resends, malformed-number tests."""
+        assert self.ws is not None
+        await self.ws.send(wire.encode_car_message(event))
+
+    async def wait_event_acked(self, eseq: int, timeout_s: float = 10.0) -> None:
+        """Until an event_ack of this boot covers eseq (acks are cumulative); raises TimeoutError."""
+        async with asyncio.timeout(timeout_s):
+            while self.acked_eseq is None or self.acked_eseq < eseq:
+                self._event_acked.clear()
+                await self._event_acked.wait()
 
     async def send_raw(self, data: bytes | str) -> None:
         assert self.ws is not None
@@ -166,6 +203,10 @@ class WireCar:
                     if msg.boot_id == self.boot_id:
                         self.acked_seq = msg.seq
                         self._acked.set()
+                elif isinstance(msg, wire.EventAck):
+                    if msg.boot_id == self.boot_id:
+                        self.acked_eseq = max(msg.eseq, self.acked_eseq or 0)
+                        self._event_acked.set()
                 elif isinstance(msg, wire.CommandMessage):
                     self.commands.append(ReceivedCommand(msg.command, msg.id, time.monotonic()))
                     self._got_command.set()

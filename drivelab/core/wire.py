@@ -327,7 +327,7 @@ _server_adapter: TypeAdapter[Any] = TypeAdapter(Annotated[ServerMessage, Field(d
 # ---- encoding and decoding -------------------------------------------------------------------------------
 
 
-def _raise_for(exc: ValidationError, what: str, data: str | bytes) -> NoReturn:
+def raise_for(exc: ValidationError, what: str, data: str | bytes) -> NoReturn:
     """Map a pydantic ValidationError onto the WireError subclass that says what was wrong."""
     errors = exc.errors(include_url=False)
     kinds = {e["type"] for e in errors}
@@ -367,16 +367,40 @@ def _check_hello_version(data: str | bytes) -> None:
             raise VersionMismatch(f"hello: protocol version {version!r}, this side speaks {PROTOCOL_VERSION}")
 
 
+def pack_binary(head: bytes, payload: bytes, *, max_head: int = MAX_HEADER_BYTES) -> bytes:
+    """The one binary framing of drivelab's sockets: prefix (magic, version, u16 length), header, payload."""
+    if len(head) > max_head:
+        raise OversizedMessage(f"binary message header is {len(head)} bytes, limit {max_head}")
+    return _PREFIX.pack(FRAME_MAGIC, PROTOCOL_VERSION, len(head)) + head + payload
+
+
+def unpack_binary(data: bytes, *, max_head: int = MAX_HEADER_BYTES) -> tuple[bytes, bytes]:
+    """(header bytes, payload) of a binary message; raises Malformed/Oversized/VersionMismatch."""
+    if len(data) > MAX_FRAME_BYTES:
+        raise OversizedMessage(f"binary message is {len(data)} bytes, limit {MAX_FRAME_BYTES}")
+    if len(data) < FRAME_PREFIX_BYTES:
+        raise MalformedMessage(f"binary message is {len(data)} bytes, shorter than its prefix")
+    magic, version, head_len = _PREFIX.unpack_from(data)
+    if magic != FRAME_MAGIC:
+        raise MalformedMessage(f"binary message has magic {magic!r}, expected {FRAME_MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise VersionMismatch(f"message of protocol version {version}, this side speaks {PROTOCOL_VERSION}")
+    if head_len > max_head:
+        raise OversizedMessage(f"binary message header is {head_len} bytes, limit {max_head}")
+    end = FRAME_PREFIX_BYTES + head_len
+    if len(data) < end:
+        raise MalformedMessage("binary message ends inside its header")
+    return bytes(data[FRAME_PREFIX_BYTES:end]), bytes(data[end:])
+
+
 def encode_frame(header: FrameHeader, jpeg: bytes) -> bytes:
     """One binary frame message: prefix + JSON header + JPEG bytes. Raises Oversized/MalformedMessage."""
-    head = header.model_dump_json().encode()
-    if len(head) > MAX_HEADER_BYTES:
-        raise OversizedMessage(f"frame header is {len(head)} bytes, limit {MAX_HEADER_BYTES}")
-    _check_jpeg(jpeg)
-    return _PREFIX.pack(FRAME_MAGIC, PROTOCOL_VERSION, len(head)) + head + jpeg
+    check_jpeg(jpeg)
+    return pack_binary(header.model_dump_json().encode(), jpeg)
 
 
-def _check_jpeg(jpeg: bytes) -> None:
+def check_jpeg(jpeg: bytes) -> None:
+    """A frame payload must be a JPEG (SOI marker) of at most MAX_JPEG_BYTES; raises WireError."""
     if len(jpeg) > MAX_JPEG_BYTES:
         raise OversizedMessage(f"frame JPEG is {len(jpeg)} bytes, limit {MAX_JPEG_BYTES}")
     if len(jpeg) < 4 or jpeg[:2] != b"\xff\xd8":
@@ -385,27 +409,12 @@ def _check_jpeg(jpeg: bytes) -> None:
 
 def decode_frame(data: bytes) -> Frame:
     """Parse a binary frame message; raises a WireError subclass for anything wrong with it."""
-    if len(data) > MAX_FRAME_BYTES:
-        raise OversizedMessage(f"frame message is {len(data)} bytes, limit {MAX_FRAME_BYTES}")
-    if len(data) < FRAME_PREFIX_BYTES:
-        raise MalformedMessage(f"frame message is {len(data)} bytes, shorter than its prefix")
-    magic, version, head_len = _PREFIX.unpack_from(data)
-    if magic != FRAME_MAGIC:
-        raise MalformedMessage(f"frame message has magic {magic!r}, expected {FRAME_MAGIC!r}")
-    if version != PROTOCOL_VERSION:
-        raise VersionMismatch(f"frame of protocol version {version}, this side speaks {PROTOCOL_VERSION}")
-    if head_len > MAX_HEADER_BYTES:
-        raise OversizedMessage(f"frame header is {head_len} bytes, limit {MAX_HEADER_BYTES}")
-    end = FRAME_PREFIX_BYTES + head_len
-    if len(data) < end:
-        raise MalformedMessage("frame message ends inside its header")
-    head = data[FRAME_PREFIX_BYTES:end]
+    head, jpeg = unpack_binary(data)
     try:
         header = FrameHeader.model_validate_json(head)
     except ValidationError as exc:
-        _raise_for(exc, "frame header", head)
-    jpeg = bytes(data[end:])
-    _check_jpeg(jpeg)
+        raise_for(exc, "frame header", head)
+    check_jpeg(jpeg)
     return Frame(header, jpeg)
 
 
@@ -425,7 +434,7 @@ def decode_car_message(data: bytes | str) -> CarMessage:
     except ValidationError as exc:
         if (_json_object(data) or {}).get("type") == "frame":
             raise MalformedMessage("a frame must be a binary message") from None
-        _raise_for(exc, "car message", data)
+        raise_for(exc, "car message", data)
     if isinstance(msg, Hello) and msg.protocol_version != PROTOCOL_VERSION:
         raise VersionMismatch(
             f"hello: protocol version {msg.protocol_version}, this side speaks {PROTOCOL_VERSION}"
@@ -445,7 +454,7 @@ def decode_server_message(data: str | bytes) -> ServerMessage:
     try:
         return _server_adapter.validate_json(data)  # type: ignore[no-any-return]
     except ValidationError as exc:
-        _raise_for(exc, "server message", data)
+        raise_for(exc, "server message", data)
 
 
 def parse_command_body(data: dict[str, Any]) -> AnyCommand:
@@ -453,4 +462,4 @@ def parse_command_body(data: dict[str, Any]) -> AnyCommand:
     try:
         return command_body_adapter.validate_python(data)  # type: ignore[no-any-return]
     except ValidationError as exc:
-        _raise_for(exc, "command", json.dumps(data, default=str))
+        raise_for(exc, "command", json.dumps(data, default=str))

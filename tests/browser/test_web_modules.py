@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
+from drivelab.core import viewer, wire
 from tests.browser.browser_fixtures import PageErrors, StaticServer, watch_page
 
 pytestmark = pytest.mark.browser
@@ -31,13 +33,9 @@ def modules(chromium: Any, static_web: StaticServer) -> Iterator[Any]:
 
 
 FRAME_JS = """
-async ({header, jpeg, lengthOverride}) => {
+async (bytes) => {
   const { decodeFrameMessage } = await import('/js/protocol.js');
-  const head = new TextEncoder().encode(header);
-  const buf = new ArrayBuffer(4 + head.length + jpeg.length);
-  new DataView(buf).setUint32(0, lengthOverride ?? head.length, false);
-  new Uint8Array(buf, 4).set(head);
-  new Uint8Array(buf, 4 + head.length).set(jpeg);
+  const buf = new Uint8Array(bytes).buffer;
   try {
     const { header: h, jpeg: j } = decodeFrameMessage(buf);
     return { ok: true, header: h, jpeg: Array.from(j) };
@@ -47,32 +45,48 @@ async ({header, jpeg, lengthOverride}) => {
 }
 """
 
+JPEG = bytes([255, 216, 1, 2, 255, 217])
 
-def test_frame_message_splits_header_and_jpeg(modules: Any) -> None:
-    header = '{"type":"frame","car_id":"sim-1","seq":41,"steering":0.25}'
-    out = modules.evaluate(FRAME_JS, {"header": header, "jpeg": [255, 216, 255, 217], "lengthOverride": None})
-    assert out == {
-        "ok": True,
-        "header": {"type": "frame", "car_id": "sim-1", "seq": 41, "steering": 0.25},
-        "jpeg": [255, 216, 255, 217],
-    }
+
+def _viewer_frame() -> bytes:
+    """A live frame exactly as the server encodes it (drivelab.core.viewer)."""
+    h = wire.FrameHeader(seq=41, capture_time=2.5, steering=0.25, throttle=0.3, mode="teacher", label=0.2)
+    vf = viewer.ViewerFrame(**h.model_dump(), car_id="sim-1", fps=20.0, recording_frames=7, server_time=1.0)
+    return viewer.encode_viewer_frame(vf, JPEG)
+
+
+def _raw(head: bytes, *, magic: bytes = wire.FRAME_MAGIC, version: int = wire.PROTOCOL_VERSION,
+         length: int | None = None) -> bytes:  # fmt: skip
+    return struct.pack(">4sBH", magic, version, len(head) if length is None else length) + head + JPEG
+
+
+def test_frame_message_from_the_server_encoder_splits_header_and_jpeg(modules: Any) -> None:
+    out = modules.evaluate(FRAME_JS, list(_viewer_frame()))
+    assert out["ok"] is True and out["jpeg"] == list(JPEG)
+    h = out["header"]
+    assert (h["type"], h["car_id"], h["seq"], h["steering"], h["label"]) == ("frame", "sim-1", 41, 0.25, 0.2)
+    assert h["recording_frames"] == 7 and h["fps"] == 20.0
+
+
+GOOD = b'{"type":"frame","car_id":"c","seq":1}'
 
 
 @pytest.mark.parametrize(
-    ("header", "length", "message"),
+    ("data", "message"),
     [
-        ('{"type":"frame","car_id":"c","seq":1}', 10_000, "bad frame header length"),
-        ('{"type":"frame","car_id":"c","seq":1}', 0, "bad frame header length"),
-        ("not json", None, "not UTF-8 JSON"),
-        ('{"type":"telemetry","car_id":"c","seq":1}', None, 'lacks type "frame"'),
-        ('{"type":"frame","car_id":"c","seq":1.5}', None, "integer seq"),
-        ('{"type":"frame","seq":3}', None, "lacks car_id"),
+        (_raw(GOOD, length=10_000), "bad frame header length"),
+        (_raw(GOOD, length=0), "bad frame header length"),
+        (_raw(GOOD, magic=b"XXXX"), "magic"),
+        (_raw(GOOD, version=wire.PROTOCOL_VERSION + 1), "protocol version"),
+        (_raw(b"not json"), "not UTF-8 JSON"),
+        (_raw(b'{"type":"cars","car_id":"c","seq":1}'), 'lacks type "frame"'),
+        (_raw(b'{"type":"frame","car_id":"c","seq":1.5}'), "integer seq"),
+        (_raw(b'{"type":"frame","seq":3}'), "lacks car_id"),
+        (b"DLF", "too short"),
     ],
 )
-def test_malformed_frame_messages_raise_protocol_error(
-    modules: Any, header: str, length: int | None, message: str
-) -> None:
-    out = modules.evaluate(FRAME_JS, {"header": header, "jpeg": [1, 2], "lengthOverride": length})
+def test_malformed_frame_messages_raise_protocol_error(modules: Any, data: bytes, message: str) -> None:
+    out = modules.evaluate(FRAME_JS, list(data))
     assert out["ok"] is False
     assert out["name"] == "ProtocolError"
     assert message in out["message"]
@@ -86,7 +100,7 @@ def test_text_messages_are_validated(modules: Any) -> None:
             try { return decodeTextMessage(text).type; } catch (e) { return e.name; }
           };
           return [attempt('{"type":"cars","cars":[]}'), attempt('{"type":"cars"}'), attempt('[1]'),
-                  attempt('{"type":"telemetry"}'), attempt('{"type":"future_thing"}'), attempt('{')];
+                  attempt('{"type":"event","car_id":"c"}'), attempt('{"type":"future_thing"}'), attempt('{')];
         }"""
     )
     assert out == ["cars", "ProtocolError", "ProtocolError", "ProtocolError", "future_thing", "ProtocolError"]

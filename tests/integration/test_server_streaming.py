@@ -13,6 +13,7 @@ import numpy as np
 from websockets.asyncio.client import connect
 
 from drivelab.core.recording import SessionReader
+from drivelab.core.viewer import EventMessage, decode_viewer_frame, decode_viewer_server_message
 from tests.integration.conftest import LiveServer
 from tests.wire_car import WireCar
 
@@ -118,19 +119,22 @@ def test_viewer_gets_cars_frames_and_drives(live_server: LiveServer) -> None:
                     cars = msg["cars"]
             assert cars[0]["car_id"] == "car-c" and cars[0]["connected"]
             await car.send_frame(1, jpeg, steering=0.25)
-            got_frame = got_telemetry = False
             async with asyncio.timeout(5):
-                while not (got_frame and got_telemetry):
+                msg = await viewer.recv()
+                while not isinstance(msg, bytes):  # car lists may come first
                     msg = await viewer.recv()
-                    if isinstance(msg, bytes):
-                        n = int.from_bytes(msg[:4], "big")
-                        head = json.loads(msg[4 : 4 + n])
-                        assert head["type"] == "frame" and head["car_id"] == "car-c"
-                        assert head["seq"] == 1 and head["steering"] == 0.25
-                        assert msg[4 + n :] == jpeg
-                        got_frame = True
-                    elif json.loads(msg)["type"] == "telemetry":
-                        got_telemetry = True
+            head, frame_jpeg = decode_viewer_frame(msg)  # the car protocol's framing
+            assert head.car_id == "car-c" and head.seq == 1 and head.steering == 0.25
+            assert frame_jpeg == jpeg
+            await car.send_event("lap", source="sim", lap=1, lap_time_s=14.5, seq=1)
+            async with asyncio.timeout(5):  # events reach viewers as they happen
+                event = None
+                while event is None:
+                    msg = await viewer.recv()
+                    if isinstance(msg, str) and json.loads(msg)["type"] == "event":
+                        event = decode_viewer_server_message(msg)
+            assert isinstance(event, EventMessage) and event.car_id == "car-c"
+            assert (event.event.kind, event.event.lap, event.event.lap_time_s) == ("lap", 1, 14.5)
             drive = {"type": "drive", "car_id": "car-c", "steering": 0.5, "throttle": 0.2}
             await viewer.send(json.dumps(drive))
             await viewer.send(json.dumps({**drive, "steering": float("nan")}))
@@ -183,7 +187,7 @@ def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -
             await viewer.send("not json")
             await viewer.send(json.dumps({"type": "teleport", "car_id": "car-j"}))
             details = await errors(viewer, 3)
-            assert "binary" in details[0] and "not JSON" in details[1] and "teleport" in details[2]
+            assert "binary" in details[0] and "not valid JSON" in details[1] and "teleport" in details[2]
             await viewer.send(json.dumps({"type": "estop", "car_id": "ghost"}))
             assert "not delivered" in (await errors(viewer, 1))[0]  # an e-stop that went nowhere is said
             await car.wait_registered()  # the hub may still be registering the car (it resumes first)

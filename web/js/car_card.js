@@ -30,6 +30,19 @@ function setBar(bar, value) {
  * actions: command(carId, body) -> Promise, estop(carId) -> Promise, toggleRecording(carId, recording) -> Promise,
  * selectDriveTarget(carId). Each promise rejects with an Error whose message the card shows.
  */
+const MAX_EVENTS_SHOWN = 8;
+
+/** One line for an event: kind, the facts it has, and who said so. */
+export function describeEvent(ev) {
+  const parts = [ev.kind];
+  if (Number.isInteger(ev.lap)) parts.push(`lap ${ev.lap}`);
+  if (typeof ev.lap_time_s === "number") parts.push(`${ev.lap_time_s.toFixed(2)} s`);
+  if (ev.detail) parts.push(ev.detail);
+  const data = ev.data && typeof ev.data === "object" ? Object.entries(ev.data) : [];
+  if (ev.kind !== "lap" && data.length) parts.push(data.map(([k, v]) => `${k}=${v}`).join(" "));
+  return `${parts.join(" · ")} (${ev.source})`;
+}
+
 export class CarCard {
   constructor(template, carId, actions) {
     this.carId = carId;
@@ -218,6 +231,16 @@ export class CarCard {
       this.lastChartSeq = t.seq;
       this.chart.push({ steering: t.steering, pilot_steering: t.pilot_steering, label: t.label, throttle: t.throttle });
     }
+  }
+
+  /** Show a session event as it happens (laps, infractions, the operator's commands), newest first. */
+  event(ev) {
+    const item = document.createElement("li");
+    item.dataset.kind = ev.kind;
+    item.textContent = describeEvent(ev);
+    const log = this.el["event-log"];
+    log.prepend(item);
+    while (log.children.length > MAX_EVENTS_SHOWN) log.lastElementChild.remove();
   }
 
   /** Show a live frame. While the previous JPEG is still decoding only the newest one waits (slow tab skips). */

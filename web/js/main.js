@@ -25,7 +25,7 @@ class Dashboard {
     this.viewer = new ViewerConnection(() => this.tokens.get(), {
       onState: (state, detail) => this.showSocketState(state, detail),
       onCars: (cars) => this.updateCars(cars),
-      onTelemetry: (msg) => this.cards.get(msg.car_id)?.telemetry(msg),
+      onEvent: (carId, event) => this.cards.get(carId)?.event(event),
       onFrame: (header, jpeg) => this.cards.get(header.car_id)?.frame(header, jpeg),
       onServerError: (detail) => this.notices.error(`server refused a dashboard message: ${detail}`),
       onProtocolError: (err) => this.notices.error(`viewer: ${err.message}`),

@@ -1,21 +1,26 @@
-// The viewer websocket's message shapes, mirrored from server/viewer.py.
-// tests/unit/web/test_web_protocol.py fails when VIEWER_MESSAGE_TYPES here and in Python drift apart:
-// keep this object literal flat, one `NAME: "value"` per entry.
+// The viewer websocket's messages, mirrored from drivelab/core/viewer.py (and its binary framing from
+// drivelab/core/wire.py). tests/unit/web/test_web_protocol.py fails when VIEWER_MESSAGE_TYPES, the magic or
+// the protocol version here and in Python drift apart: keep this object literal flat, one `NAME: "value"`.
 
 export const VIEWER_MESSAGE_TYPES = Object.freeze({
-  CARS: "cars",
-  TELEMETRY: "telemetry",
   FRAME: "frame",
+  CARS: "cars",
+  EVENT: "event",
   ERROR: "error",
   DRIVE: "drive",
   ESTOP: "estop",
 });
 
+// Binary messages: magic "DLFR" | protocol version (u8) | header length (u16, big-endian) | JSON | JPEG.
+export const FRAME_MAGIC = "DLFR";
+export const PROTOCOL_VERSION = 2;
+const PREFIX_BYTES = 7;
+
 // The car's drive modes (BRIEF.md "Modes").
 export const MODES = Object.freeze(["user", "teacher", "pilot_steering", "pilot"]);
 
-// Largest binary frame header we accept; the car side caps JPEGs well below this.
-export const MAX_FRAME_HEADER_BYTES = 64 * 1024;
+// Largest binary frame header (wire.MAX_HEADER_BYTES).
+export const MAX_FRAME_HEADER_BYTES = 4 * 1024;
 
 /** Raised for a viewer message that does not match the contract. */
 export class ProtocolError extends Error {
@@ -28,20 +33,30 @@ export class ProtocolError extends Error {
 const decoder = new TextDecoder("utf-8", { fatal: true });
 
 /**
- * Split a binary frame message (4-byte big-endian header length, UTF-8 JSON header, JPEG bytes).
+ * Split a binary frame message (the car protocol's framing; header = the car's frame header + car_id, fps,
+ * recording_frames, server_time).
  * @param {ArrayBuffer} buffer
  * @returns {{header: object, jpeg: Uint8Array}}
  */
 export function decodeFrameMessage(buffer) {
   if (!(buffer instanceof ArrayBuffer)) throw new ProtocolError("frame message is not binary");
-  if (buffer.byteLength < 4) throw new ProtocolError(`frame message too short (${buffer.byteLength} bytes)`);
-  const headerLength = new DataView(buffer).getUint32(0, false);
-  if (headerLength === 0 || headerLength > MAX_FRAME_HEADER_BYTES || 4 + headerLength > buffer.byteLength) {
+  if (buffer.byteLength < PREFIX_BYTES) {
+    throw new ProtocolError(`frame message too short (${buffer.byteLength} bytes)`);
+  }
+  const view = new DataView(buffer);
+  const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));
+  if (magic !== FRAME_MAGIC) throw new ProtocolError(`frame message has magic ${JSON.stringify(magic)}`);
+  const version = view.getUint8(4);
+  if (version !== PROTOCOL_VERSION) {
+    throw new ProtocolError(`frame of protocol version ${version}; this dashboard speaks ${PROTOCOL_VERSION}`);
+  }
+  const headerLength = view.getUint16(5, false);
+  if (headerLength === 0 || headerLength > MAX_FRAME_HEADER_BYTES || PREFIX_BYTES + headerLength > buffer.byteLength) {
     throw new ProtocolError(`bad frame header length ${headerLength} in a ${buffer.byteLength}-byte message`);
   }
   let header;
   try {
-    header = JSON.parse(decoder.decode(new Uint8Array(buffer, 4, headerLength)));
+    header = JSON.parse(decoder.decode(new Uint8Array(buffer, PREFIX_BYTES, headerLength)));
   } catch (err) {
     throw new ProtocolError(`frame header is not UTF-8 JSON: ${err.message}`);
   }
@@ -51,7 +66,7 @@ export function decodeFrameMessage(buffer) {
   if (typeof header.car_id !== "string" || !Number.isInteger(header.seq)) {
     throw new ProtocolError("frame header lacks car_id or an integer seq");
   }
-  return { header, jpeg: new Uint8Array(buffer, 4 + headerLength) };
+  return { header, jpeg: new Uint8Array(buffer, PREFIX_BYTES + headerLength) };
 }
 
 /**
@@ -72,8 +87,8 @@ export function decodeTextMessage(text) {
   if (msg.type === VIEWER_MESSAGE_TYPES.CARS && !Array.isArray(msg.cars)) {
     throw new ProtocolError("cars message lacks a cars array");
   }
-  if (msg.type === VIEWER_MESSAGE_TYPES.TELEMETRY && typeof msg.car_id !== "string") {
-    throw new ProtocolError("telemetry message lacks car_id");
+  if (msg.type === VIEWER_MESSAGE_TYPES.EVENT && (typeof msg.car_id !== "string" || typeof msg.event !== "object" || msg.event === null)) {
+    throw new ProtocolError("event message lacks car_id or event");
   }
   return msg;
 }

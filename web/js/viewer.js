@@ -1,4 +1,4 @@
-// The viewer websocket: car list, telemetry and live frames in; drive and e-stop out.
+// The viewer websocket: car list, live frames and session events in; drive and e-stop out.
 // Reconnects with exponential backoff; never throws into the page on a bad message.
 
 import { decodeFrameMessage, decodeTextMessage, ProtocolError, VIEWER_MESSAGE_TYPES } from "./protocol.js";
@@ -17,7 +17,7 @@ export function viewerUrl(location, token) {
 
 /**
  * handlers: onState(state, detail) with state in connecting|open|closed|auth-failed,
- * onCars(cars), onTelemetry(msg), onFrame(header, jpeg), onServerError(detail) (the server refused one of
+ * onCars(cars), onFrame(header, jpeg), onEvent(carId, event), onServerError(detail) (the server refused one of
  * our messages), onProtocolError(error), onUnauthorised(code).
  */
 export class ViewerConnection {
@@ -126,8 +126,8 @@ export class ViewerConnection {
         case VIEWER_MESSAGE_TYPES.CARS:
           this.handlers.onCars(msg.cars);
           break;
-        case VIEWER_MESSAGE_TYPES.TELEMETRY:
-          this.handlers.onTelemetry(msg);
+        case VIEWER_MESSAGE_TYPES.EVENT:
+          this.handlers.onEvent?.(msg.car_id, msg.event);
           break;
         case VIEWER_MESSAGE_TYPES.ERROR:
           this.handlers.onServerError?.(String(msg.detail ?? "message refused"));

@@ -1,41 +1,18 @@
-"""Viewer message validation, the CLI's parser and settings, the hub's frame dedup without sockets."""
+"""The CLI's parser and settings, the hub's frame dedup without sockets."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import threading
 import time
 from pathlib import Path
-
-import pytest
 
 from drivelab.core import wire
 from server import cli
 from server.db import Database
 from server.hub import CarHub
 from server.recorder import ActiveRecording, Recorder
-from server.viewer import VIEWER_MESSAGE_TYPES, ViewerMessageError, parse_viewer_message
-
-
-def test_viewer_messages_are_validated() -> None:
-    assert set(VIEWER_MESSAGE_TYPES) == {"cars", "telemetry", "frame", "error", "drive", "estop"}
-    ok = parse_viewer_message(json.dumps({"type": "drive", "car_id": "c", "steering": 0.5, "throttle": -1}))
-    assert ok["steering"] == 0.5
-    assert parse_viewer_message('{"type": "estop", "car_id": "c"}')["type"] == "estop"
-    for bad in (
-        "nope",
-        "[]",
-        '{"type": "cars", "car_id": "c"}',  # a server->browser type
-        '{"type": "estop"}',
-        '{"type": "drive", "car_id": "c", "steering": 2, "throttle": 0}',
-        '{"type": "drive", "car_id": "c", "steering": NaN, "throttle": 0}',
-        '{"type": "drive", "car_id": "c", "steering": true, "throttle": 0}',
-        json.dumps({"type": "estop", "car_id": "c", "pad": "x" * 5000}),
-    ):
-        with pytest.raises(ViewerMessageError):
-            parse_viewer_message(bad)
 
 
 def test_cli_registers_server_and_up_with_overrides(tmp_path: Path) -> None:

@@ -56,10 +56,22 @@ def test_parser_rejects_an_unparseable_entry() -> None:
         js_frozen_object(source, "VIEWER_MESSAGE_TYPES")
 
 
-def test_viewer_message_types_match_server() -> None:
-    viewer = pytest.importorskip("server.viewer")
+def test_viewer_message_types_match_the_core_protocol() -> None:
+    from drivelab.core import viewer
+
     js_types = set(js_frozen_object(PROTOCOL_JS.read_text(encoding="utf-8"), "VIEWER_MESSAGE_TYPES").values())
     assert js_types == python_names(viewer.VIEWER_MESSAGE_TYPES)
+
+
+def test_binary_framing_constants_match_the_wire() -> None:
+    from drivelab.core import wire
+
+    source = PROTOCOL_JS.read_text(encoding="utf-8")
+    assert re.search(rf'export const FRAME_MAGIC = "{wire.FRAME_MAGIC.decode()}";', source)
+    assert re.search(rf"export const PROTOCOL_VERSION = {wire.PROTOCOL_VERSION};", source)
+    assert re.search(
+        rf"export const MAX_FRAME_HEADER_BYTES = {wire.MAX_HEADER_BYTES // 1024} \* 1024;", source
+    )
 
 
 def test_modes_in_the_mode_select_match_js_modes() -> None:
