@@ -25,14 +25,9 @@ def test_a_format_1_session_reads_as_it_was_written(tmp_path: Path) -> None:
         assert r.meta.session_id == "s20261216-120000-v1v1v1" and r.meta.throttle == 0.3
         assert len(r) == 12 and r.deleted == {2, 3, 9} and r.events() == []
         f = r[5]
-        assert (f.segment, f.seq, f.mode, f.steering, f.label) == (
-            "a1b2c3d4e5f60718",
-            105,
-            "teacher",
-            0.0,
-            0.05,
-        )
-        assert f.latency_ms is None and f.pose == pytest.approx((1.3, 0.5, 0.05)) and f.pilot_steering == 0.0
+        assert (f.segment, f.seq, f.mode) == ("a1b2c3d4e5f60718", 105, "teacher")
+        assert (f.steering, f.label, f.pilot_steering, f.latency_ms) == (-0.2, -0.15, -0.2, None)
+        assert f.pose == pytest.approx((1.3, 0.5, 0.05))
         assert r[3].pose is None and r[4].pilot_steering is None and r[0].type == "frame"
         assert [x.segment for x in r][7:9] == ["a1b2c3d4e5f60718", "0f1e2d3c4b5a6978"]
         assert r.jpeg(0)[:2] == b"\xff\xd8" and r.torn_bytes == 0
