@@ -10,7 +10,7 @@ import pytest
 from drivelab.core import recording as rec
 from drivelab.core.events import EventKind
 from drivelab.core.wire import FrameHeader
-from tests.fixture_paths import RECORDING_V1
+from tests.fixture_paths import RECORDING_V1, RECORDING_V2
 
 
 def _copy_v1(tmp_path: Path) -> Path:
@@ -61,3 +61,18 @@ def test_a_session_from_a_newer_format_is_refused_clearly(tmp_path: Path) -> Non
     (path / rec.META_FILE).write_text(meta)
     with pytest.raises(rec.RecordingError, match="reads formats 1 to"):
         rec.SessionReader(path)
+
+
+def test_a_format_2_session_reads_with_its_events_and_marks(tmp_path: Path) -> None:
+    with rec.SessionReader(RECORDING_V2) as r:
+        assert len(r) == 6 and r.deleted == {1}
+        assert [f.seq for f in r] == [1, 2, 3, 4, 5, 6] and r[4].label == pytest.approx(0.45)
+        lap, delete = r.events()
+        assert (lap.kind, lap.source, lap.eseq, lap.lap, lap.segment) == (
+            "lap",
+            "sim",
+            1,
+            1,
+            "b00700000000000b",
+        )
+        assert (delete.kind, delete.ranges, delete.segment) == ("delete", ((1, 2),), None)
