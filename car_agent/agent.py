@@ -345,6 +345,7 @@ class CarAgent:
             compute_ms=min(record.compute_s * 1e3, 600_000.0),
             latency_ms=min(max(record.latency_s * 1e3, 0.0), 600_000.0),
             speed=_finite_or_none(record.obs.speed),
+            battery_v=_finite_or_none(record.obs.battery_v, 0.0),
             pose=decision.pose if decision else None,
         )
         self.streamer.offer(OutgoingFrame(record.obs.image, header))
@@ -379,7 +380,8 @@ class CarAgent:
         return self.loop.delay
 
 
-def _finite_or_none(x: float | None) -> float | None:
-    if x is None or not (-100.0 <= x <= 100.0):
+def _finite_or_none(x: float | None, lo: float = -100.0, hi: float = 100.0) -> float | None:
+    """x when a number in [lo, hi] (the header's range), else None: a wild sensor never stops a frame."""
+    if x is None or not (lo <= x <= hi):
         return None
     return float(x)

@@ -55,8 +55,9 @@ from drivelab.core.events import Event, EventKind, EventSource, StoredEvent, chu
 from drivelab.core.wire import FrameHeader
 
 # 1: the first landing (frames only, deletion marks in deleted.json). 2: + events.dlrec, deletion marks as
-# events, frame headers are StoredFrame (with "type"). A reader reads every version up to its own.
-FORMAT_VERSION = 2
+# events, frame headers are StoredFrame (with "type"). 3: frames may carry battery_v. A reader reads every
+# version up to its own and refuses newer ones (their records may hold fields it does not know).
+FORMAT_VERSION = 3
 META_FILE = "session.json"
 DELETED_FILE = "deleted.json"
 EVENTS_FILE = "events.dlrec"

@@ -54,6 +54,7 @@ class Observation:
     capture_time: float
     seq: int
     speed: float | None = None  # m/s, only where the car measures it (the simulated car does)
+    battery_v: float | None = None  # V at the motor battery, only where the car measures it (the sim does)
     extras: dict[str, float] = field(default_factory=dict)
 
 

@@ -148,6 +148,7 @@ class FrameHeader(_Msg):
     latency_ms: Millis | None = None  # capture -> command applied
     speed: Annotated[float, Field(ge=-100.0, le=100.0)] | None = None
     pose: Pose | None = None
+    battery_v: Annotated[float, Field(ge=0.0, le=100.0)] | None = None  # motor battery, where measured
 
 
 class Ack(_Msg):

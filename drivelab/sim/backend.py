@@ -78,7 +78,10 @@ class SimBackend:
             image = self.sim.render()
             self._seq += 1
             self.sim.frame_seq = self._seq
-            return Observation(image, self._origin + self.sim.time, self._seq, speed=self.sim.car.v)
+            car = self.sim.car
+            return Observation(
+                image, self._origin + self.sim.time, self._seq, speed=car.v, battery_v=car.battery_voltage()
+            )
 
     def apply(self, command: Command) -> Command:
         """Queue the clamped command into the actuator transport delay; returns it."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drivelab.core import recording as rec
@@ -76,3 +77,18 @@ def test_a_format_2_session_reads_with_its_events_and_marks(tmp_path: Path) -> N
             "b00700000000000b",
         )
         assert (delete.kind, delete.ranges, delete.segment) == ("delete", ((1, 2),), None)
+
+
+def test_a_field_added_to_the_frame_header_is_stored_served_and_read_with_no_other_change(
+    tmp_path: Path,
+) -> None:
+    # battery_v came with format 3: older sessions read it as unknown; new ones store it as the car sent it
+    with rec.SessionReader(RECORDING_V2) as r:
+        assert r[0].battery_v is None and bool(np.isnan(r.telemetry()["battery_v"]).all())
+    meta = rec.SessionMeta(session_id="s3", car_id="c", created_at=0.0, source="live")
+    with rec.SessionWriter.create(tmp_path / "s3", meta) as w:
+        h = FrameHeader(seq=1, capture_time=1.0, steering=0.0, throttle=0.2, mode="user", battery_v=7.9)
+        w.append(h, b"\xff\xd8x", segment="b", wall_time=1.0)
+    with rec.SessionReader(tmp_path / "s3") as r:
+        assert r[0].battery_v == 7.9 and r.telemetry()["battery_v"].tolist() == [7.9]
+        assert r.meta.to_json()["format_version"] == 3 == rec.FORMAT_VERSION
