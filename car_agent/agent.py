@@ -132,10 +132,8 @@ class CarAgent:
         self.recording = False
         self.session_id: str | None = None
         self._events = backend.drain_events if isinstance(backend, GroundTruthEvents) else None
-        self._eseq = 0
         self._model_loader = model_loader or (lambda cmd: load_model_from_url(cmd, link.server, link.token))
         self._loading = threading.Lock()
-        self._eseq_lock = threading.Lock()
         self._arm_on_link = config.armed_at_start
 
     # ---- state ------------------------------------------------------------------------------------------
@@ -181,14 +179,9 @@ class CarAgent:
         log.debug("link %s", "connected" if connected else "lost")
 
     def send_event(self, kind: EventKind, source: EventSource = EventSource.CAR, **fields: Any) -> None:
-        """Number an event of this boot (`eseq`) and hand it to the link, which keeps it until acked."""
+        """Hand an event to the link, which numbers it (`eseq`) and keeps it until the server acks it."""
         fields.setdefault("time", self.clock.now())
-        self.link.send_event(Event(kind=kind, source=source, eseq=self._next_eseq(), **fields))
-
-    def _next_eseq(self) -> int:
-        with self._eseq_lock:
-            self._eseq += 1
-            return self._eseq
+        self.link.send_event(Event(kind=kind, source=source, **fields))
 
     def _on_trip(self, reason: str) -> None:
         self.send_event(EventKind.WATCHDOG, detail=reason)
@@ -354,8 +347,8 @@ class CarAgent:
     def _forward_events(self) -> None:
         if self._events is None:
             return
-        for ev in self._events():  # ground truth of the backend: numbered here, kept by the link until acked
-            self.link.send_event(ev.model_copy(update={"eseq": self._next_eseq()}))
+        for ev in self._events():  # the backend's ground truth: numbered and kept by the link until acked
+            self.link.send_event(ev)
 
     # ---- lifecycle --------------------------------------------------------------------------------------
 

@@ -128,6 +128,7 @@ class Link:
         self._queue: deque[wire.CarTextMessage] = deque()
         self._queue_lock = threading.Lock()
         self._events: OrderedDict[int, Event] = OrderedDict()  # eseq -> event, until an event_ack covers it
+        self._eseq = 0  # the last event number of this boot
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self._stopping = threading.Event()
@@ -165,19 +166,23 @@ class Link:
         with self._queue_lock:
             return len(self.spool) + len(self._events)
 
-    def send_event(self, event: Event) -> None:
-        """Keep a numbered event (`eseq` set, increasing) until the server acknowledges it; sent at once,
-        and again after a reconnect if no event_ack covered it."""
-        if event.eseq is None:
-            raise LinkError("an event sent by the car needs its eseq")
+    def send_event(self, event: Event) -> int:
+        """Number an event of this boot (`eseq` 1, 2, ...) and keep it until the server acknowledges it:
+        sent at once, and again after a reconnect if no event_ack covered it. Returns its eseq.
+
+        Numbering and queueing happen under one lock, so events from several threads (drive loop,
+        watchdog, model loader) are queued in eseq order: the server dedups by the highest eseq seen."""
         with self._queue_lock:
-            while len(self._events) >= self.config.max_pending_events:
+            self._eseq += 1
+            self._events[self._eseq] = event.model_copy(update={"eseq": self._eseq})
+            while len(self._events) > self.config.max_pending_events:
                 self._events.popitem(last=False)
                 self.stats.events_dropped += 1
                 if self.stats.events_dropped in (1, 10, 100) or self.stats.events_dropped % 1000 == 0:
                     log.warning("link: %d unacknowledged event(s) dropped", self.stats.events_dropped)
-            self._events[event.eseq] = event
+            eseq = self._eseq
         self._poke()
+        return eseq
 
     def pending_events(self) -> list[Event]:
         """Events not acknowledged yet, oldest first."""

@@ -14,14 +14,13 @@ import time
 from fastapi import WebSocket, WebSocketDisconnect
 
 from drivelab.core import wire
+from drivelab.core.errors import CLOSE_SERVER_ERROR
 from server.auth import AuthError
 from server.hub import CarHub, CarLink
 
 log = logging.getLogger(__name__)
 
 HELLO_TIMEOUT_S = 5.0
-CLOSE_PROTOCOL = 4400
-CLOSE_SERVER_ERROR = 1011
 
 
 def _reason(text: str) -> str:
@@ -75,7 +74,7 @@ async def car_endpoint(ws: WebSocket) -> None:
     except TimeoutError:
         log.warning("car %s (%s): no hello within %.0f s", token_car, peer, HELLO_TIMEOUT_S)
         with contextlib.suppress(Exception):
-            await ws.close(CLOSE_PROTOCOL, "no hello")
+            await ws.close(wire.CLOSE_MALFORMED, "no hello")
     except WebSocketDisconnect:
         pass
     except Exception:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from drivelab.core import wire
 from drivelab.core.errors import ConflictError, DrivelabError
-from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.events import CAR_EVENT_KINDS, Event, EventKind, EventSource
 from drivelab.core.viewer import CarsMessage, encode_viewer_message
 from server.live import LiveFrame, ViewerSink
 from server.recorder import Recorder
@@ -232,9 +232,11 @@ class CarHub:
         viewers, and acknowledge it once durable (at once when the car is not recording: nowhere to store)."""
         if event.eseq is None:
             raise wire.InvalidValue("event: a car's event needs its eseq (its number within the boot)")
+        if event.kind not in CAR_EVENT_KINDS or event.ranges is not None:
+            raise wire.InvalidValue(f"event: a car may not send {event.kind} events (or frame ranges)")
         boot = link.boot_id
         link.last_seen = time.time()
-        if event.eseq > link.eseen.get(boot, 0):
+        if event.eseq > link.eseen.get(boot, -1):
             link.eseen[boot] = event.eseq
             active = self.recorder.active.get(link.car_id)
             stored = active is not None and self.recorder.append_event(active, event, boot)

@@ -128,9 +128,6 @@ class FrameMarks(BaseModel):
             raise ValueError("a range is [start, stop) with stop > start")
         return self
 
-    def all_indexes(self) -> list[int]:
-        return [*self.indexes, *(i for a, b in self.ranges for i in range(a, b))]
-
 
 class FrameMarksPublic(BaseModel):
     session_id: str

@@ -212,7 +212,7 @@ class Recorder:
                 return
         await self.wait_closed([row.car_id])  # a stop in progress closes the writer first
         await loop.run_in_executor(
-            self._pool, lambda: rec.append_events(row.path, events, wall_time=time.time())
+            self._pool, lambda: rec.append_events(row.path, rest, wall_time=time.time())
         )
 
     async def stop(self, car_id: str) -> SessionRow:

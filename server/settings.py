@@ -36,7 +36,6 @@ class ServerSettings(BaseSettings):
     # uvicorn's websocket stack ("auto" is websockets-sansio here: lower latency than legacy websockets)
     ws_impl: Literal["auto", "websockets", "websockets-sansio", "wsproto"] = "auto"
     sync_threads: int = Field(4, ge=1, le=64)
-    viewer_queue_frames: int = Field(2, ge=1, le=64)  # per viewer and car: unsent latest frames kept
     # Training jobs: how many trainer processes run at once (the rest wait in a FIFO queue), the torch
     # CPU threads each gets (None: the trainer's default), and SIGTERM -> SIGKILL grace on cancel.
     job_concurrency: int = Field(1, ge=1, le=16)

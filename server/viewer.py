@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections import deque
 
 from fastapi import WebSocket, WebSocketDisconnect
 
@@ -41,8 +42,8 @@ class Viewer:
         self.ws = ws
         self._frames: dict[str, LiveFrame] = {}
         self._cars: str | None = None
-        self._errors: list[str] = []
-        self._events: list[str] = []
+        self._errors: deque[str] = deque(maxlen=MAX_PENDING_ERRORS)
+        self._events: deque[str] = deque(maxlen=MAX_PENDING_EVENTS)
         self._wake = asyncio.Event()
         self.skipped = 0
 
@@ -58,16 +59,14 @@ class Viewer:
         self._wake.set()
 
     def offer_event(self, car_id: str, event: Event) -> None:
-        """Queue a session event for the browser (the last few hundred: a flood must not grow memory)."""
-        if len(self._events) < MAX_PENDING_EVENTS:
-            self._events.append(encode_viewer_message(EventMessage(car_id=car_id, event=event)))
-            self._wake.set()
+        """Queue a session event for the browser; of a flood, only the latest MAX_PENDING_EVENTS wait."""
+        self._events.append(encode_viewer_message(EventMessage(car_id=car_id, event=event)))
+        self._wake.set()
 
     def offer_error(self, detail: str) -> None:
-        """Tell the browser why its message was refused (the last few only: a buggy page may flood)."""
-        if len(self._errors) < MAX_PENDING_ERRORS:
-            self._errors.append(encode_viewer_message(ErrorMessage(detail=detail)))
-            self._wake.set()
+        """Tell the browser why its message was refused (the latest few only: a buggy page may flood)."""
+        self._errors.append(encode_viewer_message(ErrorMessage(detail=detail)))
+        self._wake.set()
 
     async def run_sender(self) -> None:
         while True:
@@ -77,9 +76,9 @@ class Viewer:
                 msg, self._cars = self._cars, None
                 await self.ws.send_text(msg)
             while self._errors:
-                await self.ws.send_text(self._errors.pop(0))
+                await self.ws.send_text(self._errors.popleft())
             while self._events:
-                await self.ws.send_text(self._events.pop(0))
+                await self.ws.send_text(self._events.popleft())
             while self._frames:
                 car_id = next(iter(self._frames))
                 frame = self._frames.pop(car_id)

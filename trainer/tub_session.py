@@ -92,6 +92,7 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
         },
     )
     rows = []  # every record is checked before the session is created: a bad tub leaves nothing behind
+    last_seq: dict[str, int] = {}
     for r in tub.records:
         v = r.values
         wall = r.timestamp_ms / 1000.0
@@ -109,7 +110,14 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
             )
         except (ValidationError, TypeError, ValueError) as exc:
             raise TubError(f"{tub_path}: record {r.index} cannot be stored: {exc}") from exc
-        rows.append((r, header, str(v.get("drivelab/segment", r.session_id)), wall))
+        segment = str(v.get("drivelab/segment", r.session_id))
+        if segment in last_seq and header.seq <= last_seq[segment]:
+            raise TubError(
+                f"{tub_path}: record {r.index}: seq {header.seq} is not after {last_seq[segment]} in "
+                f"session {segment!r} (records must be in capture order)"
+            )
+        last_seq[segment] = header.seq
+        rows.append((r, header, segment, wall))
     with SessionWriter.create(session_path, meta) as writer:
         for r, header, segment, wall in rows:
             jpeg = tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b""

@@ -6,6 +6,6 @@
 - `recording`: the on-disk session format (frames and events);
 - `artifact`: the model artifact (model.onnx + card.json).
 
-It imports none of car_agent, server, trainer or the simulator, and nothing heavier than numpy, OpenCV
-and pydantic, so the car-only install carries it.
+It imports none of car_agent, server, trainer or the simulator, and nothing heavier than numpy and
+pydantic, so the car-only install carries it.
 """

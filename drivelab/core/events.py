@@ -49,6 +49,21 @@ class EventKind(StrEnum):
     INFO = "info"
 
 
+# What a car may report. Marks, deletions and operator commands are the server's to record: a car that sends
+# one is refused (4422), so a car can never delete frames.
+CAR_EVENT_KINDS: frozenset[EventKind] = frozenset(
+    {
+        EventKind.LAP,
+        EventKind.INFRACTION,
+        EventKind.WATCHDOG,
+        EventKind.FAULT,
+        EventKind.MODEL,
+        EventKind.RESET,
+        EventKind.INFO,
+    }
+)
+
+
 class EventSource(StrEnum):
     """Who says so: ground truth of the simulator, the operator, a detector on frames, the server, the car."""
 
@@ -96,6 +111,17 @@ def to_ranges(indexes: Iterable[int]) -> list[Range]:
             out[-1][1] = i + 1
         else:
             out.append([i, i + 1])
+    return [(a, b) for a, b in out]
+
+
+def merge_ranges(ranges: Iterable[Range]) -> list[Range]:
+    """Sorted [start, stop) ranges with overlapping and touching ones merged."""
+    out: list[list[int]] = []
+    for a, b in sorted(ranges):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
     return [(a, b) for a, b in out]
 
 

@@ -51,7 +51,15 @@ import numpy as np
 from pydantic import Field, ValidationError
 
 from drivelab.core.errors import DrivelabError
-from drivelab.core.events import Event, EventKind, EventSource, StoredEvent, chunk_ranges, to_ranges
+from drivelab.core.events import (
+    Event,
+    EventKind,
+    EventSource,
+    StoredEvent,
+    chunk_ranges,
+    merge_ranges,
+    to_ranges,
+)
 from drivelab.core.wire import FrameHeader
 
 # 1: the first landing (frames only, deletion marks in deleted.json). 2: + events.dlrec, deletion marks as
@@ -224,8 +232,11 @@ def _pack(header: dict[str, Any], payload: bytes = b"") -> bytes:
 
 
 # One lock per events file, shared by a session's writer and by append_events(): whoever writes holds it,
-# so a failed write can cut its own partial record off without cutting anyone else's.
+# so a failed write can cut its own partial record off without cutting anyone else's. _EVENT_ENDS holds,
+# per file, the size after the last whole write made under the lock: a file of that size has no torn tail,
+# so append_events() scans (framing only) just when a crash may have left one.
 _EVENT_LOCKS: dict[str, threading.Lock] = {}
+_EVENT_ENDS: dict[str, int] = {}
 _EVENT_LOCKS_GUARD = threading.Lock()
 
 
@@ -233,6 +244,19 @@ def _events_lock(path: Path) -> threading.Lock:
     key = str(path.resolve())
     with _EVENT_LOCKS_GUARD:
         return _EVENT_LOCKS.setdefault(key, threading.Lock())
+
+
+def _append_events_locked(path: Path, fd: int, data: bytes) -> None:
+    """Append whole event records durably; the caller holds the file's lock. A torn tail is cut off first."""
+    key = str(path.resolve())
+    size = os.fstat(fd).st_size
+    if _EVENT_ENDS.get(key) != size:
+        with open(path, "rb") as f:
+            end = _scan_file(f).end
+        if size > end:  # a crash mid-write: records appended after it would never be read
+            os.ftruncate(fd, end)
+    _write_durably(fd, data)
+    _EVENT_ENDS[key] = os.fstat(fd).st_size
 
 
 def _write_durably(fd: int, data: bytes) -> None:
@@ -316,19 +340,26 @@ def read_v1_deleted(path: str | os.PathLike[str]) -> frozenset[int]:
     return frozenset(marks)
 
 
-def replay_deleted(events: Iterable[Event], n_frames: int, initial: Iterable[int] = ()) -> frozenset[int]:
-    """The deleted frames after replaying delete/restore events in order over `initial` (format 1 marks)."""
-    deleted = {i for i in initial if 0 <= i < n_frames}
+def apply_marks(deleted: set[int], events: Iterable[Event]) -> bool:
+    """Replay delete/restore events, in order, onto `deleted` (in place); True if any was a mark."""
+    changed = False
     for ev in events:
         if ev.kind not in (EventKind.DELETE, EventKind.RESTORE) or not ev.ranges:
             continue
+        changed = True
         for a, b in ev.ranges:
-            span = range(a, min(b, n_frames))
             if ev.kind == EventKind.DELETE:
-                deleted.update(span)
+                deleted.update(range(a, b))
             else:
-                deleted.difference_update(span)
-    return frozenset(deleted)
+                deleted.difference_update(range(a, b))
+    return changed
+
+
+def replay_deleted(events: Iterable[Event], n_frames: int, initial: Iterable[int] = ()) -> frozenset[int]:
+    """The deleted frames (< n_frames) after replaying delete/restore events in order over `initial`."""
+    deleted = set(initial)
+    apply_marks(deleted, events)
+    return frozenset(i for i in deleted if 0 <= i < n_frames)
 
 
 def mark_events(
@@ -336,10 +367,12 @@ def mark_events(
     indexes: Iterable[int],
     n_frames: int,
     *,
+    ranges: Iterable[tuple[int, int]] = (),
     source: EventSource = EventSource.OPERATOR,
     detail: str = "",
 ) -> list[Event]:
-    """delete / restore events covering `indexes` (checked against 0..n_frames-1; InvalidRecordError)."""
+    """delete / restore events covering `indexes` and [start, stop) `ranges`, each checked against the
+    session's 0..n_frames-1 (InvalidRecordError); ranges are merged, never expanded into indexes."""
     if kind not in (EventKind.DELETE, EventKind.RESTORE):
         raise InvalidRecordError(f"mark events are delete or restore, not {kind}")
     checked = []
@@ -347,9 +380,14 @@ def mark_events(
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < n_frames:
             raise InvalidRecordError(f"frame index {i!r} is not in 0..{n_frames - 1}")
         checked.append(int(i))
+    spans = list(to_ranges(checked))
+    for a, b in ranges:
+        if not 0 <= a < b <= n_frames:
+            raise InvalidRecordError(f"frame range [{a}, {b}) is not within [0, {n_frames})")
+        spans.append((a, b))
     return [
         Event(kind=kind, source=source, ranges=chunk, detail=detail)
-        for chunk in chunk_ranges(to_ranges(checked))
+        for chunk in chunk_ranges(merge_ranges(spans))
     ]
 
 
@@ -363,7 +401,7 @@ def append_events(path: str | os.PathLike[str], events: Sequence[Event], *, wall
     with _events_lock(target):
         fd = _open_append(target)
         try:
-            _write_durably(fd, data)
+            _append_events_locked(target, fd, data)
         finally:
             os.close(fd)
 
@@ -431,8 +469,9 @@ class SessionWriter:
         self.file_bytes = file_bytes
         self._file_no = file_no
         self._fd = _open_append(path / _data_name(file_no))
-        self._events_fd = _open_append(path / EVENTS_FILE)
-        self._events_lock = _events_lock(path / EVENTS_FILE)
+        self._events_path = path / EVENTS_FILE
+        self._events_fd = _open_append(self._events_path)
+        self._events_lock = _events_lock(self._events_path)
         self._file_size = os.fstat(self._fd).st_size
         self._count = count
         self._durable = count
@@ -464,8 +503,8 @@ class SessionWriter:
     def open(cls, path: str | os.PathLike[str], *, file_bytes: int = DEFAULT_FILE_BYTES) -> SessionWriter:
         """Resume appending to an existing session, truncating torn tails left by a crash.
 
-        A format-1 session is upgraded in place: its session.json says format 2 from now on (format-1
-        frame records read as format 2; its deleted.json stays the initial set of marks)."""
+        An older session is upgraded in place: its session.json says FORMAT_VERSION from now on (older
+        frame records read as they are; a format-1 deleted.json stays the initial set of marks)."""
         p = Path(path)
         meta = read_meta(p)
         files = _data_files(p)
@@ -584,7 +623,7 @@ class SessionWriter:
             try:
                 if ebuf:
                     with self._events_lock:
-                        _write_durably(self._events_fd, b"".join(ebuf))
+                        _append_events_locked(self._events_path, self._events_fd, b"".join(ebuf))
                     ebuf = []
                 if buf:
                     batch = b"".join(buf)
@@ -637,7 +676,8 @@ class SessionReader:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         self.meta = read_meta(self.path)
-        self._v1_deleted = read_v1_deleted(self.path)
+        self._marked: set[int] = set(read_v1_deleted(self.path))  # replayed incrementally by refresh()
+        self._marked_for = -1  # the frame count `deleted` was derived for
         self.deleted: frozenset[int] = frozenset()
         self._events: list[StoredEvent] = []
         self._events_end = 0
@@ -674,8 +714,11 @@ class SessionReader:
         events, self._events_end, size = _read_events_file(self.path / EVENTS_FILE, self._events_end)
         self._events.extend(events)
         self.torn_bytes = torn + size - self._events_end
-        self.deleted = replay_deleted(self._events, len(self._offsets), self._v1_deleted)
-        return len(self._offsets)
+        n = len(self._offsets)
+        if apply_marks(self._marked, events) or n != self._marked_for:  # only new events are replayed
+            self.deleted = frozenset(i for i in self._marked if 0 <= i < n)
+            self._marked_for = n
+        return n
 
     def __len__(self) -> int:
         return len(self._offsets)

@@ -354,7 +354,7 @@ def _json_object(data: str | bytes) -> dict[str, Any] | None:
     """`data` parsed as a JSON object, or None (to look at a message that failed validation)."""
     try:
         raw = json.loads(data)
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: nesting deeper than Python's json can parse
         return None
     return raw if isinstance(raw, dict) else None
 
@@ -397,7 +397,8 @@ def unpack_binary(data: bytes, *, max_head: int = MAX_HEADER_BYTES) -> tuple[byt
 def encode_frame(header: FrameHeader, jpeg: bytes) -> bytes:
     """One binary frame message: prefix + JSON header + JPEG bytes. Raises Oversized/MalformedMessage."""
     check_jpeg(jpeg)
-    return pack_binary(header.model_dump_json().encode(), jpeg)
+    # Unknown optional fields are left out, not sent as null: smaller, and readable by a peer without them.
+    return pack_binary(header.model_dump_json(exclude_none=True).encode(), jpeg)
 
 
 def check_jpeg(jpeg: bytes) -> None:
@@ -463,4 +464,4 @@ def parse_command_body(data: dict[str, Any]) -> AnyCommand:
     try:
         return command_body_adapter.validate_python(data)  # type: ignore[no-any-return]
     except ValidationError as exc:
-        raise_for(exc, "command", json.dumps(data, default=str))
+        raise_for(exc, "command", "")  # a command is never a hello: nothing to re-read (nor re-serialise)

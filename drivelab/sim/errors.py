@@ -1,14 +1,17 @@
 """Errors of the simulator, as one tree.
 
-SimError
-├── TrackError        a track file or spec is malformed, not closed, or overlaps itself
-└── SimConfigError    a simulator, physics or camera parameter is out of range
+drivelab.core.errors.DrivelabError
+└── SimError
+    ├── TrackError        a track file or spec is malformed, not closed, or overlaps itself
+    └── SimConfigError    a simulator, physics or camera parameter is out of range
 """
 
 from __future__ import annotations
 
+from drivelab.core.errors import DrivelabError
 
-class SimError(Exception):
+
+class SimError(DrivelabError):
     """Base of every error the simulator raises on purpose."""
 
 

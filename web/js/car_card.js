@@ -209,7 +209,7 @@ export class CarCard {
     for (const control of [el.mode, el.throttle, el.delay, el.trim, el.arm, el.reset]) control.disabled = disabled;
   }
 
-  /** Apply one telemetry message (or a frame header, which carries the same fields). */
+  /** Show the telemetry of a live frame's header (the car's frame header plus fps and recording count). */
   telemetry(t) {
     const { el } = this;
     el["applied-steering"].textContent = fmt(t.steering);

@@ -186,7 +186,7 @@ async def _marks(
 
     def events() -> list[Event]:
         with _reader(db, readers, session_id) as r:
-            return rec.mark_events(kind, body.all_indexes(), len(r))
+            return rec.mark_events(kind, body.indexes, len(r), ranges=body.ranges)
 
     await recorder.add_events(row, await asyncio.to_thread(events))
 

@@ -153,3 +153,34 @@ def test_bad_server_message_closes_with_its_code(server: WireServer) -> None:
         server.wait_for(lambda: server.log.connections >= 2 or None, what="reconnect")
     finally:
         link.close()
+
+
+def test_events_from_many_threads_are_numbered_in_queue_order() -> None:
+    # Numbering and queueing under one lock: the server dedups by the highest eseq it has seen, so an
+    # event queued after a higher-numbered one would be dropped as a resend (and acked).
+    import threading
+
+    from drivelab.core.events import Event, EventKind, EventSource
+
+    link = Link(
+        LinkConfig(server="http://127.0.0.1:9", token="t"),
+        Spool(),
+        car_id="car-1",
+        boot_id="boot-1",
+        hello=lambda offset, rtt: None,  # type: ignore[arg-type,return-value]
+        on_message=lambda m: None,
+    )
+
+    def burst() -> None:
+        for _ in range(200):
+            link.send_event(Event(kind=EventKind.INFO, source=EventSource.CAR))
+
+    threads = [threading.Thread(target=burst) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    eseqs = [e.eseq for e in link.pending_events()]
+    assert eseqs == list(range(1, 801))
+    link._ack_events(500)
+    assert [e.eseq for e in link.pending_events()] == list(range(501, 801))

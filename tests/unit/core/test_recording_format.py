@@ -272,3 +272,26 @@ def test_kill_9_keeps_every_synced_frame(tmp_path: Path) -> None:
         assert len(r) >= last
         assert [f.seq for f in r] == list(range(len(r)))
         assert all(f.jpeg == bytes([f.seq % 256]) * 3000 for f in r)
+
+
+def test_marks_after_a_torn_events_tail_are_kept(tmp_path: Path) -> None:
+    path = tmp_path / "s"
+    with SessionWriter.create(path, _meta()) as w:
+        for i in range(10):
+            _append(w, i)
+    rec.mark_deleted(path, [1])
+    with open(path / rec.EVENTS_FILE, "ab") as f:
+        f.write(b"DLR1\x00\x01")  # a crash in the middle of the next mark
+    assert rec.mark_deleted(path, [2]) == {1, 2}  # the torn record is cut off, the new mark is read
+    with SessionReader(path) as r:
+        assert r.torn_bytes == 0 and [e.ranges for e in r.events()] == [((1, 2),), ((2, 3),)]
+
+
+def test_mark_ranges_are_checked_and_merged_never_expanded() -> None:
+    from drivelab.core.events import EventKind
+
+    (ev,) = rec.mark_events(EventKind.DELETE, [5, 9], 100, ranges=[(0, 6), (50, 100)])
+    assert ev.ranges == ((0, 6), (9, 10), (50, 100))
+    for bad in ((0, 101), (2**39, 2**40), (5, 5)):
+        with pytest.raises(InvalidRecordError):
+            rec.mark_events(EventKind.DELETE, [], 100, ranges=[bad])

@@ -122,3 +122,19 @@ def test_tub_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     args = parser.parse_args(["tub", "import", str(tmp_path / "nothing"), str(tmp_path / "s2")])
     assert args.func(args) == 1
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_a_tub_with_records_out_of_order_is_refused_and_leaves_nothing(tmp_path: Path) -> None:
+    tub = read_tub(FIXTURE_TUB)
+    rows = [TubRow(r.session_id, r.timestamp_ms, r.values, tub.jpeg(r)) for r in tub.records]
+    for k, seq in ((3, 7), (4, 6)):  # the car's seq going backwards within one session
+        rows[k] = TubRow(
+            rows[k].session_id, rows[k].timestamp_ms, {**rows[k].values, "drivelab/seq": seq}, rows[k].jpeg
+        )
+    layout = TubLayout(
+        [*tub.inputs, "drivelab/seq"], [*tub.types, "int"], tub.metadata, max_len=16, created_at=1.0
+    )
+    shuffled = write_tub(tmp_path / "tub", rows, layout, [])
+    with pytest.raises(TubError, match="not after"):
+        import_tub(shuffled, tmp_path / "session")
+    assert not (tmp_path / "session").exists()
