@@ -176,7 +176,10 @@ class CarAgent:
         return self.loop.period + d.artificial_delay_s + compute
 
     def _on_link_state(self, connected: bool) -> None:
+        """A socket known to be closed stops the car at once (the watchdog would only ~0.5 s later)."""
         log.debug("link %s", "connected" if connected else "lost")
+        if not connected:
+            self.guard.trip("link lost: connection to the server closed")
 
     def send_event(self, kind: EventKind, source: EventSource = EventSource.CAR, **fields: Any) -> None:
         """Hand an event to the link, which numbers it (`eseq`) and keeps it until the server acks it."""

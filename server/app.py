@@ -74,6 +74,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             command_timeout_s=settings.command_timeout_s,
             commit_interval_s=settings.commit_interval_s,
             ack_interval_s=settings.ack_interval_s,
+            max_unsynced_bytes=settings.car_max_unsynced_bytes,
         )
         readers = SessionReaders()
         job_manager = JobManager(

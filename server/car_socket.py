@@ -16,6 +16,7 @@ from fastapi import WebSocket, WebSocketDisconnect
 from drivelab.core import wire
 from drivelab.core.errors import CLOSE_SERVER_ERROR
 from server.auth import AuthError
+from server.budget import CLOSE_RATE_LIMITED, RateBudget, RateLimited
 from server.hub import CarHub, CarLink
 
 log = logging.getLogger(__name__)
@@ -65,12 +66,17 @@ async def car_endpoint(ws: WebSocket) -> None:
             raise AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
         link = await hub.connect(hello, out, lambda code, reason: ws.close(code, reason))
         sender = asyncio.create_task(_sender(ws, out))
-        await _serve(ws, hub, link)
+        await _serve(ws, hub, link, RateBudget(ws.app.state.settings.car_budget))
     except (wire.WireError, AuthError) as exc:
         who = link.car_id if link else token_car
         log.warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
         with contextlib.suppress(Exception):
             await ws.close(exc.close_code, _reason(str(exc)))
+    except RateLimited as exc:
+        who = link.car_id if link else token_car
+        log.warning("car %s (%s): closing with %d: %s", who, peer, CLOSE_RATE_LIMITED, exc)
+        with contextlib.suppress(Exception):
+            await ws.close(CLOSE_RATE_LIMITED, _reason(str(exc)))
     except TimeoutError:
         log.warning("car %s (%s): no hello within %.0f s", token_car, peer, HELLO_TIMEOUT_S)
         with contextlib.suppress(Exception):
@@ -90,17 +96,23 @@ async def car_endpoint(ws: WebSocket) -> None:
             hub.disconnect(link, out)
 
 
-async def _serve(ws: WebSocket, hub: CarHub, link: CarLink) -> None:
+async def _serve(ws: WebSocket, hub: CarHub, link: CarLink, budget: RateBudget) -> None:
     while True:
-        msg = wire.decode_car_message(await _receive(ws))
+        data = await _receive(ws)
+        wait = budget.charge(len(data))
+        if wait > 0:  # over budget: this car's socket is not read meanwhile (backpressure on it alone)
+            await asyncio.sleep(wait)
+        msg = wire.decode_car_message(data)
         if isinstance(msg, wire.Frame):
             hub.on_frame(link, msg)
+            await hub.backpressure(link)
         elif isinstance(msg, wire.Ack):
             hub.on_ack(link, msg)
         elif isinstance(msg, wire.StateReport):
             hub.on_state(link, msg.state)
         elif isinstance(msg, wire.Ping):
-            link.send(wire.encode_server_message(wire.Pong(t=msg.t, server_time=time.time())))
+            # droppable: a car that floods pings and does not read gets no more than its queue holds
+            link.send(wire.encode_server_message(wire.Pong(t=msg.t, server_time=time.time())), droppable=True)
         elif isinstance(msg, wire.ClockReport):
             link.clock_offset_s = msg.clock_offset_s
         elif isinstance(msg, wire.Event):

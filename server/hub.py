@@ -18,10 +18,12 @@ from dataclasses import dataclass, field
 
 from drivelab.core import wire
 from drivelab.core.errors import ConflictError, DrivelabError
-from drivelab.core.events import CAR_EVENT_KINDS, Event, EventKind, EventSource
+from drivelab.core.events import CAR_EVENT_KINDS, CAR_EVENT_SOURCES, Event, EventKind, EventSource
+from drivelab.core.recording import RecordingError
 from drivelab.core.viewer import CarsMessage, encode_viewer_message
+from server.budget import LogLimiter
 from server.live import LiveFrame, ViewerSink
-from server.recorder import Recorder
+from server.recorder import ActiveRecording, Recorder
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +32,8 @@ log = logging.getLogger(__name__)
 MAX_CAR_QUEUE = 256
 CARS_COALESCE_S = 0.1  # car-list changes (connects, acks with new state) batch into one viewer message
 CLOSE_REPLACED = 4409  # another connection of the same car_id took over
+# A boot's frames count from 1; a gap wider than this (about 6 days at 20 Hz) is a broken or hostile car.
+MAX_SEQ_JUMP = 10_000_000
 
 # Operator commands that become session events once the car has carried them out. A reset, a model load
 # and a watchdog trip are reported by the car itself; recording on/off is the session's own start and end.
@@ -82,6 +86,7 @@ class CarLink:
     out: asyncio.Queue[str] | None = None
     pending: dict[str, asyncio.Future[wire.Ack]] = field(default_factory=dict)
     close: Callable[[int, str], Awaitable[None]] | None = None
+    log: LogLimiter = field(default_factory=lambda: LogLimiter(log))  # one car cannot flood the log
     _fps_window: float = 0.0
     _fps_count: int = 0
 
@@ -114,6 +119,7 @@ class CarHub:
         command_timeout_s: float = 2.0,
         commit_interval_s: float = 0.005,
         ack_interval_s: float = 0.05,
+        max_unsynced_bytes: int = 32 * 1024 * 1024,
     ) -> None:
         self.recorder = recorder
         self.cars: dict[str, CarLink] = {}
@@ -122,6 +128,7 @@ class CarHub:
         self.command_timeout_s = command_timeout_s
         self.commit_interval_s = commit_interval_s
         self.ack_interval_s = ack_interval_s
+        self.max_unsynced_bytes = max_unsynced_bytes
         self._dirty = asyncio.Event()
         self._acks: set[str] = set()  # cars with frames to acknowledge
         self._tasks: list[asyncio.Task[None]] = []
@@ -202,6 +209,12 @@ class CarHub:
             written = active.writer.last_seq(boot)
             if written is not None and (last is None or written > last):
                 last = written
+        if h.seq > (last or 0) + MAX_SEQ_JUMP:
+            # A seq far ahead would make every later frame of this boot look like a resend: dropped, yet
+            # acked, so the car would discard frames that were never stored. Refused (4422) instead.
+            raise wire.InvalidValue(
+                f"frame seq {h.seq} jumps more than {MAX_SEQ_JUMP} ahead of {last or 0} (seqs count from 1)"
+            )
         now = time.time()
         link.last_seen = now
         if last is None or h.seq > last:
@@ -219,6 +232,15 @@ class CarHub:
         self._acks.add(link.car_id)
         self._dirty.set()
 
+    async def backpressure(self, link: CarLink) -> None:
+        """Wait (reading nothing more from this car) while its recording holds more than the cap of
+        bytes not yet durable: a car that sends faster than the disk takes is slowed, nobody else."""
+        active = self.recorder.active.get(link.car_id)
+        while active is not None and active.unsynced_bytes > self.max_unsynced_bytes and not active.failed:
+            self._dirty.set()
+            await asyncio.sleep(self.commit_interval_s or 0.005)
+            active = self.recorder.active.get(link.car_id)
+
     @staticmethod
     def _update_rate(link: CarLink, now: float) -> None:
         link._fps_count += 1
@@ -232,17 +254,26 @@ class CarHub:
         viewers, and acknowledge it once durable (at once when the car is not recording: nowhere to store)."""
         if event.eseq is None:
             raise wire.InvalidValue("event: a car's event needs its eseq (its number within the boot)")
-        if event.kind not in CAR_EVENT_KINDS or event.ranges is not None:
-            raise wire.InvalidValue(f"event: a car may not send {event.kind} events (or frame ranges)")
+        if event.kind not in CAR_EVENT_KINDS:
+            raise wire.InvalidValue(
+                f"event: a car may not send {event.kind} events (the server records them)"
+            )
+        if event.ranges is not None:
+            raise wire.InvalidValue("event: a car may not send frame ranges (marks are the operator's)")
+        if event.source not in CAR_EVENT_SOURCES:
+            raise wire.InvalidValue(f"event: a car may not speak for the {event.source}")
         boot = link.boot_id
         link.last_seen = time.time()
         if event.eseq > link.eseen.get(boot, -1):
-            link.eseen[boot] = event.eseq
             active = self.recorder.active.get(link.car_id)
-            stored = active is not None and self.recorder.append_event(active, event, boot)
+            try:
+                stored = active is not None and self.recorder.append_event(active, event, boot)
+            except RecordingError as exc:  # not storable: refused, and not counted as seen (nor acked)
+                raise wire.InvalidValue(f"event: cannot be stored: {exc}") from exc
+            link.eseen[boot] = event.eseq
             if active is None or stored:
                 self._publish_event(link.car_id, event)
-            log.info("car %s event %s", link.car_id, describe_event(event))
+            link.log.info("car %s event %s", link.car_id, describe_event(event))
         link.ack_pending = True
         self._acks.add(link.car_id)
         self._dirty.set()
@@ -256,7 +287,10 @@ class CarHub:
         and to the viewers. Its car-clock time is estimated from the car's clock offset."""
         link = self.cars.get(car_id)
         if event.time is None and link is not None:
-            event = event.model_copy(update={"time": time.time() - link.clock_offset_s})
+            # validated, not model_copy'd: an absurd clock offset must not put an unreadable time on disk
+            car_time = time.time() - link.clock_offset_s
+            if abs(car_time) <= 1e12:
+                event = Event.model_validate({**event.model_dump(), "time": car_time})
         active = self.recorder.active.get(car_id)
         if active is not None:
             self.recorder.append_event(active, event, None)
@@ -397,31 +431,52 @@ class CarHub:
         if wake_in is not None:
             asyncio.get_running_loop().call_later(wake_in, self._dirty.set)
         batch = self.recorder.take_dirty()
+        in_batch = {a.car_id for a in batch}
+        # Cars with nothing to sync are acked now, not after the others' fsync; a recording being stopped
+        # is durable once its writer has closed.
+        later = {c for c in snapshot if c in in_batch or self.recorder.is_closing(c)}
+        for car_id in snapshot.keys() - later:
+            self._send_acks(*snapshot[car_id])
+
+        def durable(chunk: list[ActiveRecording]) -> None:
+            """Each group of writers is acked as soon as its own fsync is done: a big car's slow sync
+            holds back only the cars in its group (the recorder gives big writers a group of their own)."""
+            for a in chunk:
+                if a.car_id in snapshot and not self.recorder.is_closing(a.car_id):
+                    acked.add(a.car_id)
+                    self._send_acks(*snapshot[a.car_id])
+
+        acked: set[str] = set()
         failed: set[str] = set()
         if batch:
-            done = {a.car_id for a in await self.recorder.commit(batch)}
-            failed = {a.car_id for a in batch} - done
-        # A recording stopped meanwhile is not in the batch: its last frames are durable once it closed.
-        await self.recorder.wait_closed(snapshot)
-        for car_id, (link, boot, seq, eseq) in snapshot.items():
-            if car_id in failed:
-                link.ack_pending = True
-                self._acks.add(car_id)
-                continue
-            acks: list[wire.ServerMessage] = []
-            if seq is not None:
-                acks.append(wire.FrameAck(car_id=car_id, boot_id=boot, seq=seq))
-            if eseq is not None:
-                acks.append(wire.EventAck(car_id=car_id, boot_id=boot, eseq=eseq))
-            sent = [link.send(wire.encode_server_message(a), droppable=True) for a in acks]
-            if not all(sent) and link.connected:
-                # The car is not reading: retry later rather than grow its queue.
-                link.ack_pending = True
-                self._acks.add(car_id)
-                asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
+            done = {a.car_id for a in await self.recorder.commit(batch, on_durable=durable)}
+            failed = in_batch - done
+        closing = [c for c in later if c not in acked and c not in failed]
+        if closing:
+            await self.recorder.wait_closed(closing)
+            for car_id in closing:
+                self._send_acks(*snapshot[car_id])
+        for car_id in failed & snapshot.keys():
+            link = snapshot[car_id][0]
+            link.ack_pending = True
+            self._acks.add(car_id)
         if failed:
             await asyncio.sleep(0.5)  # a failing disk: retry, do not spin
             self._dirty.set()
+
+    def _send_acks(self, link: CarLink, boot: str, seq: int | None, eseq: int | None) -> None:
+        """frame_ack and event_ack up to what is durable; a car that does not read is retried later."""
+        acks: list[wire.ServerMessage] = []
+        if seq is not None:
+            acks.append(wire.FrameAck(car_id=link.car_id, boot_id=boot, seq=seq))
+        if eseq is not None:
+            acks.append(wire.EventAck(car_id=link.car_id, boot_id=boot, eseq=eseq))
+        sent = [link.send(wire.encode_server_message(a), droppable=True) for a in acks]
+        if not all(sent) and link.connected:
+            # The car is not reading: retry later rather than grow its queue.
+            link.ack_pending = True
+            self._acks.add(link.car_id)
+            asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
 
     async def _heartbeat_loop(self) -> None:
         """Heartbeat every connected car; the car's watchdog stops it when these stop."""

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
 
-from drivelab.core.events import Range, StoredEvent
+from drivelab.core.events import StoredEvent
 from drivelab.core.recording import FrameRecord, StoredFrame
 from drivelab.core.viewer import CarPublic, RecordingPublic
 from drivelab.core.wire import Ident
@@ -117,8 +117,9 @@ class FrameMarks(BaseModel):
     """Frames to mark deleted or restore: indexes, [start, stop) index ranges, or both."""
 
     model_config = ConfigDict(extra="forbid")
-    indexes: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=1_000_000)] = []
-    ranges: Annotated[list[Range], Field(max_length=100_000)] = []
+    # strict: [true], ["3"] or 4.0 are not frame indexes
+    indexes: Annotated[list[Annotated[StrictInt, Field(ge=0)]], Field(max_length=1_000_000)] = []
+    ranges: Annotated[list[tuple[StrictInt, StrictInt]], Field(max_length=100_000)] = []
 
     @model_validator(mode="after")
     def _not_empty(self) -> FrameMarks:

@@ -13,7 +13,7 @@ import logging
 import os
 import secrets
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,12 +21,13 @@ from pathlib import Path
 from drivelab.core import recording as rec
 from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
 from drivelab.core.events import Event
-from drivelab.core.wire import CarState, FrameHeader
+from drivelab.core.wire import CarState, FrameHeader, InvalidValue
 from server.db import DELETED, RECORDING, STOPPED, Database, SessionRow
 
 log = logging.getLogger(__name__)
 
 PROGRESS_INTERVAL_S = 2.0  # how often frame counts of live sessions reach the database
+BIG_SYNC_BYTES = 1024 * 1024  # a writer with this much to sync gets its own group in a commit
 
 
 class RecorderError(DrivelabError):
@@ -77,6 +78,7 @@ class ActiveRecording:
     first_capture: float | None = None
     last_capture: float | None = None
     failed: bool = False
+    unsynced_bytes: int = 0  # appended since the last successful commit: the car's backpressure measure
 
     @property
     def frames(self) -> int:
@@ -183,7 +185,13 @@ class Recorder:
         self, active: ActiveRecording, boot_id: str, h: FrameHeader, jpeg: bytes, offset: float
     ) -> None:
         """Buffer one frame of a recording car (durable at the next commit)."""
-        active.writer.append(h, jpeg, segment=boot_id, wall_time=h.capture_time + offset)
+        wall = h.capture_time + offset
+        if not -1e12 <= wall <= 1e12:  # what the reader accepts: never store what it would refuse
+            raise InvalidValue(
+                f"frame {h.seq}: capture time + the car's clock offset ({wall:.3g} s) is absurd"
+            )
+        active.writer.append(h, jpeg, segment=boot_id, wall_time=wall)
+        active.unsynced_bytes += len(jpeg)
         if active.first_capture is None:
             active.first_capture = h.capture_time
         active.last_capture = h.capture_time
@@ -281,28 +289,51 @@ class Recorder:
         dirty, self._dirty = self._dirty, set()
         return [self.active[c] for c in dirty if c in self.active]
 
-    async def commit(self, batch: list[ActiveRecording]) -> list[ActiveRecording]:
-        """fsync every writer in batch (sync_threads chunks in parallel); returns those now durable."""
+    def is_closing(self, car_id: str) -> bool:
+        """True while a stop of this car's recording is closing its writer."""
+        return car_id in self._closing
+
+    async def commit(
+        self,
+        batch: list[ActiveRecording],
+        on_durable: Callable[[list[ActiveRecording]], None] = lambda chunk: None,
+    ) -> list[ActiveRecording]:
+        """fsync every writer in batch (groups in parallel in the pool); returns those now durable.
+
+        `on_durable` is called with each group as soon as its fsync is done, so that a writer with much to
+        write (BIG_SYNC_BYTES or more) — in a group of its own — delays nobody else's acknowledgement."""
         loop = asyncio.get_running_loop()
-        n = self._threads
-        chunks = [batch[i::n] for i in range(min(n, len(batch)))]
-        # One executor call per chunk, not per writer: thread hand-offs cost the event loop more than fsync.
-        parts = await asyncio.gather(*(loop.run_in_executor(self._pool, _sync_all, c) for c in chunks))
-        results: dict[str, int | BaseException] = {}
-        for chunk, part in zip(chunks, parts, strict=True):
-            for a, r in zip(chunk, part, strict=True):
-                results[a.car_id] = r
+        big = [[a] for a in batch if a.unsynced_bytes >= BIG_SYNC_BYTES]
+        small = [a for a in batch if a.unsynced_bytes < BIG_SYNC_BYTES]
+        n = max(1, self._threads - len(big))
+        # One executor call per group, not per writer: thread hand-offs cost the event loop more than fsync.
+        chunks = big + [small[i::n] for i in range(min(n, len(small)))]
+        pending = {a.car_id: a.unsynced_bytes for a in batch}
+
+        async def sync(
+            chunk: list[ActiveRecording],
+        ) -> tuple[list[ActiveRecording], list[int | BaseException]]:
+            return chunk, await loop.run_in_executor(self._pool, _sync_all, chunk)
+
         done = []
-        for active in batch:
-            result = results[active.car_id]
-            if isinstance(result, BaseException):
-                if not active.failed:
-                    log.error("session %s: commit failed: %r (not acknowledged)", active.session_id, result)
-                active.failed = True
-                self._dirty.add(active.car_id)
-            else:
-                active.failed = False
-                done.append(active)
+        for next_done in asyncio.as_completed([sync(c) for c in chunks]):
+            chunk, part = await next_done
+            ok = []
+            for active, result in zip(chunk, part, strict=True):
+                if isinstance(result, BaseException):
+                    if not active.failed:
+                        log.error(
+                            "session %s: commit failed: %r (not acknowledged)", active.session_id, result
+                        )
+                    active.failed = True
+                    self._dirty.add(active.car_id)
+                else:
+                    active.failed = False
+                    active.unsynced_bytes -= pending[active.car_id]
+                    ok.append(active)
+            done.extend(ok)
+            if ok:
+                on_durable(ok)
         now = time.monotonic()
         if now - self._progress_at >= PROGRESS_INTERVAL_S and self.active:
             # One batched UPDATE for all sessions: per-session ORM work in threads starves the event loop.

@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from server.budget import BudgetSettings
+
 DEFAULT_WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 
 
@@ -36,11 +38,27 @@ class ServerSettings(BaseSettings):
     # uvicorn's websocket stack ("auto" is websockets-sansio here: lower latency than legacy websockets)
     ws_impl: Literal["auto", "websockets", "websockets-sansio", "wsproto"] = "auto"
     sync_threads: int = Field(4, ge=1, le=64)
+    # What one car may cost (server.budget): over it the car is throttled (its socket not read), and
+    # closed with 4429 when it stays over for car_close_after_s; recorded bytes not yet durable per car.
+    car_messages_per_s: float = Field(400.0, gt=0.0)
+    car_bytes_per_s: float = Field(8 * 1024 * 1024, gt=0.0)
+    car_close_after_s: float = Field(5.0, gt=0.0, le=600.0)
+    car_max_unsynced_bytes: int = Field(32 * 1024 * 1024, ge=1024 * 1024)
     # Training jobs: how many trainer processes run at once (the rest wait in a FIFO queue), the torch
     # CPU threads each gets (None: the trainer's default), and SIGTERM -> SIGKILL grace on cancel.
     job_concurrency: int = Field(1, ge=1, le=16)
     job_threads: int | None = Field(None, ge=1, le=256)
     job_cancel_grace_s: float = Field(5.0, gt=0.0, le=120.0)
+
+    @property
+    def car_budget(self) -> BudgetSettings:
+        return BudgetSettings(
+            messages_per_s=self.car_messages_per_s,
+            message_burst=2 * self.car_messages_per_s,
+            bytes_per_s=self.car_bytes_per_s,
+            byte_burst=2 * self.car_bytes_per_s,
+            close_after_s=self.car_close_after_s,
+        )
 
     @property
     def sqlite_path(self) -> Path:

@@ -2,6 +2,9 @@
 benchmark (no drive loop, no rendering). It answers every command with an ack and applies the state
 change a real car would report (mode, throttle, e-stop, arm, recording). It sends events numbered like
 the car agent's (eseq 1, 2, ... per boot) and records the server's event_ack.
+
+Measurement hooks (the ingest benchmark): `on_message(msg, t)` sees every server message with its arrival
+time before the car handles it; `reads=False` makes a car that never reads its socket (a flooding car).
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ import asyncio
 import contextlib
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from websockets.asyncio.client import ClientConnection, connect
@@ -34,6 +38,11 @@ class WireCar:
     car_id: str
     boot_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     auto_ack: bool = True
+    # Called with every decoded server message and time.monotonic() at its arrival, before it is handled.
+    on_message: Callable[[wire.ServerMessage, float], None] | None = None
+    # False: connect() starts no receive task, so nothing is ever read (the socket library stops reading
+    # from TCP once a few messages wait); the waits below then never return.
+    reads: bool = True
     state: wire.CarState = field(
         default_factory=lambda: wire.CarState(
             mode="user",
@@ -85,7 +94,8 @@ class WireCar:
             state=self.state,
         )
         await self.ws.send(wire.encode_car_message(hello))
-        self._rx = asyncio.create_task(self._receive())
+        if self.reads:
+            self._rx = asyncio.create_task(self._receive())
 
     async def close(self) -> None:
         if self.ws is not None:
@@ -195,6 +205,8 @@ class WireCar:
         try:
             async for data in self.ws:
                 msg = wire.decode_server_message(data)
+                if self.on_message is not None:
+                    self.on_message(msg, time.monotonic())
                 if isinstance(msg, wire.Heartbeat):
                     self.heartbeats += 1
                     self.last_heartbeat = time.monotonic()

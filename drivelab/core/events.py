@@ -20,7 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field
 Seq = Annotated[int, Field(ge=0, lt=2**63)]
 Seconds = Annotated[float, Field(ge=-1e12, le=1e12)]
 Text = Annotated[str, Field(max_length=1000)]
-Scalar = float | int | bool | str | None
+# Short strings only: a whole event must fit a stored record (64 KiB) even with every character escaped.
+Scalar = float | int | bool | Annotated[str, Field(max_length=200)] | None
 FrameIndex = Annotated[int, Field(ge=0, lt=2**40)]
 MAX_RANGES = 2048  # per event; more marks in one request become several events in one durable batch
 
@@ -62,6 +63,10 @@ CAR_EVENT_KINDS: frozenset[EventKind] = frozenset(
         EventKind.INFO,
     }
 )
+
+
+# Who a car may say an event comes from: itself, the simulator it runs, or a detector on its frames.
+CAR_EVENT_SOURCES: frozenset[str] = frozenset({"car", "sim", "detector"})
 
 
 class EventSource(StrEnum):

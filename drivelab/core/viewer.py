@@ -124,9 +124,9 @@ def decode_viewer_frame(data: bytes) -> tuple[ViewerFrame, bytes]:
     """Parse a live-frame message (what the dashboard does in JS; here for tests and Python clients)."""
     head, jpeg = wire.unpack_binary(data)
     try:
-        return ViewerFrame.model_validate_json(head), jpeg
+        return ViewerFrame.model_validate_json(head, strict=True), jpeg
     except ValidationError as exc:
-        wire.raise_for(exc, "viewer frame", head)
+        wire.raise_for(exc, "viewer frame", "")
 
 
 def encode_viewer_message(msg: ViewerServerMessage | ViewerClientMessage) -> str:
@@ -140,14 +140,14 @@ def decode_viewer_message(data: str | bytes) -> ViewerClientMessage:
     if len(data) > MAX_VIEWER_MESSAGE:
         raise wire.OversizedMessage(f"viewer message is {len(data)} characters, limit {MAX_VIEWER_MESSAGE}")
     try:
-        return _client_adapter.validate_json(data)  # type: ignore[no-any-return]
+        return _client_adapter.validate_json(data, strict=True)  # type: ignore[no-any-return]
     except ValidationError as exc:
-        wire.raise_for(exc, "viewer message", data)
+        wire.raise_for(exc, "viewer message", "")
 
 
 def decode_viewer_server_message(data: str) -> ViewerServerMessage:
     """Parse a server -> browser text message (for tests and Python clients); raises WireError."""
     try:
-        return _server_adapter.validate_json(data)  # type: ignore[no-any-return]
+        return _server_adapter.validate_json(data, strict=True)  # type: ignore[no-any-return]
     except ValidationError as exc:
-        wire.raise_for(exc, "viewer message", data)
+        wire.raise_for(exc, "viewer message", "")

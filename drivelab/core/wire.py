@@ -328,25 +328,46 @@ _server_adapter: TypeAdapter[Any] = TypeAdapter(Annotated[ServerMessage, Field(d
 # ---- encoding and decoding -------------------------------------------------------------------------------
 
 
+# How pydantic's error types map onto this protocol's errors, most specific first: (error type, the location
+# it must have — None for anywhere, () for the message itself —, the WireError it becomes). One table, so a
+# REST body and a wire message get the same answer for the same fault.
+_ERROR_MAP: tuple[tuple[str, tuple[str, ...] | None, type[WireError]], ...] = (
+    ("json_invalid", None, MalformedMessage),
+    ("model_type", (), MalformedMessage),
+    ("dict_type", (), MalformedMessage),
+    ("union_tag_not_found", None, MalformedMessage),
+    ("union_tag_invalid", (), UnknownMessageType),
+    ("literal_error", ("type",), MalformedMessage),  # a binary frame whose header says it is a hello
+    ("finite_number", None, NonFiniteValue),
+)
+
+
 def raise_for(exc: ValidationError, what: str, data: str | bytes) -> NoReturn:
-    """Map a pydantic ValidationError onto the WireError subclass that says what was wrong."""
+    """Raise the WireError that says what was wrong with a message pydantic refused (see _ERROR_MAP).
+
+    `data` is the message's text, re-read only to answer a hello of another version with VersionMismatch
+    whatever else is wrong with it; pass "" where the message cannot be a hello."""
     errors = exc.errors(include_url=False)
-    kinds = {e["type"] for e in errors}
+    for kind, loc, error in _ERROR_MAP:
+        found = next(
+            (e for e in errors if e["type"] == kind and (loc is None or tuple(e["loc"]) == loc)), None
+        )
+        if found is None:
+            continue
+        if error is NonFiniteValue and data:
+            _check_hello_version(data)
+        where = ".".join(str(p) for p in found["loc"])
+        if kind == "json_invalid":
+            raise error(f"{what}: not valid JSON ({found['msg']})") from None
+        if error is NonFiniteValue:
+            raise error(f"{what}: {where}: NaN or infinity is not allowed") from None
+        if loc == ():
+            raise error(f"{what}: expected a JSON object with a known 'type' ({found['msg']})") from None
+        raise error(f"{what}: {where or 'message'}: {found['msg']}") from None
+    if data:
+        _check_hello_version(data)
     first = errors[0]
     where = ".".join(str(p) for p in first["loc"]) or "message"
-    if "json_invalid" in kinds:
-        raise MalformedMessage(f"{what}: not valid JSON ({first['msg']})") from None
-    if kinds & {"model_type", "dict_type", "union_tag_not_found"} and len(first["loc"]) == 0:
-        raise MalformedMessage(f"{what}: expected a JSON object with a 'type'") from None
-    if "union_tag_not_found" in kinds:
-        raise MalformedMessage(f"{what}: {where}: {first['msg']}") from None
-    if "union_tag_invalid" in kinds and len(first["loc"]) == 0:
-        raise UnknownMessageType(f"{what}: {first['msg']}") from None
-    _check_hello_version(data)
-    if "finite_number" in kinds:
-        bad = next(e for e in errors if e["type"] == "finite_number")
-        loc = ".".join(str(p) for p in bad["loc"])
-        raise NonFiniteValue(f"{what}: {loc}: NaN or infinity is not allowed") from None
     raise InvalidValue(f"{what}: {where}: {first['msg']}") from None
 
 
@@ -413,9 +434,9 @@ def decode_frame(data: bytes) -> Frame:
     """Parse a binary frame message; raises a WireError subclass for anything wrong with it."""
     head, jpeg = unpack_binary(data)
     try:
-        header = FrameHeader.model_validate_json(head)
+        header = FrameHeader.model_validate_json(head, strict=True)
     except ValidationError as exc:
-        raise_for(exc, "frame header", head)
+        raise_for(exc, "frame header", "")  # a binary frame is never a hello
     check_jpeg(jpeg)
     return Frame(header, jpeg)
 
@@ -432,7 +453,7 @@ def decode_car_message(data: bytes | str) -> CarMessage:
     if len(data) > MAX_TEXT_BYTES:
         raise OversizedMessage(f"text message is {len(data)} characters, limit {MAX_TEXT_BYTES}")
     try:
-        msg = _car_text_adapter.validate_json(data)
+        msg = _car_text_adapter.validate_json(data, strict=True)
     except ValidationError as exc:
         if (_json_object(data) or {}).get("type") == "frame":
             raise MalformedMessage("a frame must be a binary message") from None
@@ -454,7 +475,7 @@ def decode_server_message(data: str | bytes) -> ServerMessage:
     if len(data) > MAX_TEXT_BYTES:
         raise OversizedMessage(f"server message is {len(data)} bytes, limit {MAX_TEXT_BYTES}")
     try:
-        return _server_adapter.validate_json(data)  # type: ignore[no-any-return]
+        return _server_adapter.validate_json(data, strict=True)  # type: ignore[no-any-return]
     except ValidationError as exc:
         raise_for(exc, "server message", data)
 
@@ -462,6 +483,6 @@ def decode_server_message(data: str | bytes) -> ServerMessage:
 def parse_command_body(data: dict[str, Any]) -> AnyCommand:
     """Validate a command body (e.g. a REST request's JSON) with the same rules the car applies."""
     try:
-        return command_body_adapter.validate_python(data)  # type: ignore[no-any-return]
+        return command_body_adapter.validate_python(data, strict=True)  # type: ignore[no-any-return]
     except ValidationError as exc:
         raise_for(exc, "command", "")  # a command is never a hello: nothing to re-read (nor re-serialise)

@@ -27,9 +27,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.extras import laptop_only_imports
+
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("drivelab", "car_agent", "server", "trainer")  # what pyproject.toml ships
-HEAVY = ("torch", "fastapi", "starlette", "rerun", "sqlalchemy", "uvicorn")  # never on a car-only install
+HEAVY = laptop_only_imports()  # never on a car-only install: what only the laptop extras bring
 
 
 @dataclass(frozen=True)

@@ -118,7 +118,7 @@ def test_dropped_link_stops_the_car_within_half_a_second_and_needs_re_arming() -
         server.wait_for(lambda: backend.last() == Command(0.0, 0.0) or None, timeout=2.0, what="stop")
         with backend.lock:
             stop_at = next(t for t, c in backend.applied if t >= t_drop and c == Command(0.0, 0.0))
-        assert stop_at - t_drop <= 0.5
+        assert stop_at - t_drop <= 0.25  # a known close stops at once, not when the watchdog fires (~0.45 s)
         server.refusing.clear()
         server.wait_for(lambda: len(server.log.hellos) >= 2 or None, timeout=5.0, what="reconnect")
         time.sleep(0.2)
@@ -129,7 +129,7 @@ def test_dropped_link_stops_the_car_within_half_a_second_and_needs_re_arming() -
             ),
             what="watchdog event",
         )
-        assert "heartbeat" in report.detail
+        assert "link lost" in report.detail
         ack = server.command(wire.Arm(), "re-arm")
         assert ack.ok
         server.wait_for(lambda: backend.last() == Command(0.25, 0.35) or None, what="driving again")

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.extras import laptop_only_imports
+
 ROOT = Path(__file__).resolve().parents[3]
 
 CAR_MODULES = [
@@ -33,7 +35,7 @@ CAR_MODULES = [
     "car_agent.backends.pca9685",
     "car_agent.backends.camera",
 ]
-HEAVY = ["torch", "fastapi", "rerun", "server", "trainer", "starlette", "sqlalchemy", "uvicorn"]
+HEAVY = ["server", "trainer", *laptop_only_imports()]
 
 
 def test_car_modules_do_not_import_heavy_packages() -> None:

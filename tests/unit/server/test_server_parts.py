@@ -7,6 +7,7 @@ import asyncio
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from drivelab.core import wire
 from server import cli
@@ -144,11 +145,11 @@ def test_commit_loop_survives_an_unexpected_error(tmp_path: Path) -> None:
     real_commit = recorder.commit
     calls = []
 
-    async def commit_failing_once(batch: list[ActiveRecording]) -> list[ActiveRecording]:
+    async def commit_failing_once(batch: list[ActiveRecording], **kw: Any) -> list[ActiveRecording]:
         calls.append(len(batch))
         if len(calls) == 1:
             raise RuntimeError("a bug in one round")
-        return await real_commit(batch)
+        return await real_commit(batch, **kw)
 
     recorder.commit = commit_failing_once  # type: ignore[method-assign]
 
