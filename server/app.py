@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -20,6 +21,7 @@ from server.db import Database
 from server.hub import CarHub
 from server.jobs import JobManager
 from server.recorder import Recorder
+from server.request_limits import RefuseBeforeReading
 from server.sessions_store import SessionReaders
 from server.settings import ServerSettings
 from server.viewer import viewer_endpoint
@@ -55,6 +57,22 @@ async def _drivelab_error(request: Request, exc: Exception) -> JSONResponse:
     if status >= 500:
         log.error("%s %s: %s: %s", request.method, request.url.path, type(exc).__name__, exc)
     return JSONResponse({"detail": str(exc)}, status_code=status)
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    """422 in the API's one error shape: `detail` says what is wrong in words, `errors` lists each fault."""
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
+    first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+    where = ".".join(str(p) for p in first.get("loc", ()))
+    faults = [
+        {
+            "loc": [str(p) for p in e.get("loc", ())],
+            "msg": str(e.get("msg", "")),
+            "type": str(e.get("type", "")),
+        }
+        for e in errors
+    ]
+    return JSONResponse({"detail": f"{where}: {first.get('msg')}", "errors": faults}, status_code=422)
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -115,6 +133,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         lifespan=lifespan,
     )
     app.add_exception_handler(DrivelabError, _drivelab_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_middleware(RefuseBeforeReading)  # outermost: auth and body size before anything reads a body
     app.include_router(health.router)
     app.include_router(cars.router)
     app.include_router(sessions.router)

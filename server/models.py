@@ -16,6 +16,26 @@ if TYPE_CHECKING:
     from server.hub import CarHub, CarLink
 
 
+class ErrorPublic(BaseModel):
+    """The one shape of every error answer: what is wrong, in words (and, for 422, each fault)."""
+
+    detail: str
+    errors: list[dict[str, Any]] | None = None
+
+
+# Declared on every router, so that OpenAPI says what each route can answer besides success.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorPublic, "description": text}
+    for code, text in (
+        (401, "missing or wrong operator token (checked before the body is read)"),
+        (404, "no such session, car or job"),
+        (409, "the state does not allow it now (not connected, already recording, ...)"),
+        (413, "request body over the route's limit"),
+        (422, "a body or parameter that does not validate"),
+    )
+}
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
     version: str

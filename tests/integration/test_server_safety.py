@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
 import re
+import socket
 import struct
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -113,6 +120,11 @@ def test_websockets_refuse_bad_tokens(live_server: LiveServer) -> None:
         ("out_of_range", wire.CLOSE_INVALID),
         ("oversized", wire.CLOSE_OVERSIZED),
         ("bad_magic", wire.CLOSE_MALFORMED),
+        ("nested_json", wire.CLOSE_MALFORMED),
+        ("frame_says_hello", wire.CLOSE_MALFORMED),
+        ("string_number", wire.CLOSE_INVALID),
+        ("bool_number", wire.CLOSE_INVALID),
+        ("seq_poison", wire.CLOSE_INVALID),
     ],
 )
 def test_bad_messages_close_that_car_only(live_server: LiveServer, name: str, code: int) -> None:
@@ -128,6 +140,11 @@ def test_bad_messages_close_that_car_only(live_server: LiveServer, name: str, co
         "out_of_range": [hello, _raw_frame((good % 1).replace('"steering":0.0', '"steering":7.0'))],
         "oversized": [hello, _raw_frame(good % 1, JPEG + bytes(wire.MAX_JPEG_BYTES))],
         "bad_magic": [hello, b"XXXX" + _raw_frame(good % 1)[4:]],
+        "nested_json": [hello, "[" * 1000],
+        "frame_says_hello": [hello, _raw_frame((good % 1).replace('"type":"frame"', '"type":"hello"'))],
+        "string_number": [hello, _raw_frame((good % 1).replace('"throttle":0.0', '"throttle":"0.1"'))],
+        "bool_number": [hello, _raw_frame((good % 1).replace('"steering":0.0', '"steering":true'))],
+        "seq_poison": [hello, _raw_frame(good % (2**63 - 1))],
     }
     bad_url = live_server.car_url("bad-car")
 
@@ -155,3 +172,134 @@ def test_second_connection_of_a_car_replaces_the_first(live_server: LiveServer) 
                 await second.wait_acked(0)
 
     asyncio.run(run())
+
+
+def test_unauthenticated_bodies_are_refused_before_they_are_read(server_process: Any) -> None:
+    """A 200 MB body without a token: 401 at once, and the server's memory does not take it in."""
+    server = server_process()
+    assert server.proc is not None
+    pid, port = server.proc.pid, int(server.base_url.rsplit(":", 1)[1])
+    rss_before = _rss_mb(pid)
+    huge = 200 * 1024 * 1024
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(
+            b"POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            + f"Content-Length: {huge}\r\n\r\n".encode()
+        )
+        chunk = b"x" * (1024 * 1024)
+        sent = 0
+        with contextlib.suppress(OSError):  # the server may close its side once it has answered
+            while sent < 16 * len(chunk):
+                sock.sendall(chunk)
+                sent += len(chunk)
+        answer = sock.recv(4096).decode(errors="replace")
+    assert answer.startswith("HTTP/1.1 401"), answer[:200]
+    assert _rss_mb(pid) - rss_before < 20
+    base, auth = server.base_url, {"Authorization": f"Bearer {server.operator_token}"}
+    # 401 wins over 422: malformed JSON without a token is an auth failure first
+    r = httpx.post(f"{base}/api/sessions", content=b"{not json", headers={"Content-Type": "application/json"})
+    assert r.status_code == 401 and r.json() == {"detail": "missing or wrong operator token"}
+    # with the token: over the route's limit is 413 before reading, malformed is 422, one error shape
+    r = httpx.post(f"{base}/api/cars/x/commands", content=b"x" * (2 * 1024 * 1024), headers=auth)
+    assert r.status_code == 413 and "over" in r.json()["detail"]
+    r = httpx.post(f"{base}/api/sessions", json={"car_id": 5}, headers=auth)
+    assert r.status_code == 422 and r.json()["detail"].startswith("body.car_id") and r.json()["errors"]
+    r = httpx.post(f"{base}/api/sessions/s1/frames/delete", json={"indexes": [True]}, headers=auth)
+    assert r.status_code == 422  # strict: a boolean is not a frame index
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_viewer_junk_then_estop_still_works(live_server: LiveServer) -> None:
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url("car-n"), "car-n") as car,
+            connect(live_server.viewer_url(), compression=None) as viewer,
+        ):
+            await car.wait_registered()
+            for junk in (
+                "[" * 1000,
+                "{" * 5000,
+                b"\x00" * 100,
+                '{"type":"drive","car_id":"car-n","steering":"1"}',
+            ):
+                await viewer.send(junk)
+            errors = 0
+            async with asyncio.timeout(5):
+                while errors < 4:
+                    msg = await viewer.recv()
+                    if isinstance(msg, str) and json.loads(msg)["type"] == "error":
+                        errors += 1
+            await viewer.send(json.dumps({"type": "estop", "car_id": "car-n"}))
+            await car.wait_command("estop")
+
+    asyncio.run(run())
+
+
+def test_a_flooding_car_trips_no_other_cars_watchdog(live_server: LiveServer) -> None:
+    """One car floods pings, events and 1 MiB frames without reading its socket; honest cars keep their
+    heartbeats (a car's watchdog trips after 0.5 s without one) and their frames are acked."""
+    flood_s = 3.0
+    frame_head = '{"type":"frame","seq":%d,"capture_time":1.0,"steering":0.0,"throttle":0.0,"mode":"user"}'
+
+    async def flood() -> int:
+        n = 0
+        async with connect(live_server.car_url("flooder"), compression=None, max_size=None) as ws:
+            await ws.send(_hello("flooder"))
+            ping = wire.encode_car_message(wire.Ping(t=1.0))
+            big = b"\xff\xd8" + bytes(wire.MAX_JPEG_BYTES - 4) + b"\xff\xd9"
+            t_end = time.monotonic() + flood_s
+            with contextlib.suppress(ConnectionClosed, TimeoutError):
+                async with asyncio.timeout(flood_s + 1):  # sends block once the server stops reading us
+                    while time.monotonic() < t_end:
+                        n += 1
+                        await ws.send(ping)
+                        event = {
+                            "type": "event",
+                            "kind": "info",
+                            "source": "car",
+                            "eseq": n,
+                            "detail": "x" * 900,
+                        }
+                        await ws.send(json.dumps(event))
+                        if n % 50 == 0:
+                            await ws.send(_raw_frame(frame_head % n, big))
+        return n
+
+    async def honest(car: WireCar) -> None:
+        seq = 0
+        t_end = time.monotonic() + flood_s + 0.5
+        while time.monotonic() < t_end:
+            seq += 1
+            await car.send_frame(seq, JPEG)
+            await asyncio.sleep(0.05)
+        await car.wait_acked(seq, timeout_s=10)
+
+    beats: dict[str, list[float]] = {"honest-1": [], "honest-2": []}
+
+    def on_message(car_id: str) -> Callable[[wire.ServerMessage, float], None]:
+        def seen(msg: wire.ServerMessage, t: float) -> None:
+            if isinstance(msg, wire.Heartbeat):
+                beats[car_id].append(t)
+
+        return seen
+
+    async def run() -> int:
+        cars = [WireCar(live_server.car_url(c), c, on_message=on_message(c)) for c in beats]
+        async with cars[0] as a, cars[1] as b:
+            await a.wait_registered()
+            await b.wait_registered()
+            sent, *_ = await asyncio.gather(flood(), honest(a), honest(b))
+            assert a.close_code is None and b.close_code is None
+        return sent
+
+    sent = asyncio.run(run())
+    assert sent > 100  # the flood did flood
+    for car_id, times in beats.items():
+        gap = max(b - a for a, b in itertools.pairwise(times))
+        assert gap < 0.5, f"{car_id} went {gap:.3f} s without a heartbeat: its watchdog would have tripped"

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Body, HTTPException, status
 from drivelab.core import wire
 from server.deps import HubDep, Operator, TokensDep
 from server.hub import CarNotConnected
-from server.models import CarPublic, CarTokenPublic, CommandPublic, car_public
+from server.models import ERROR_RESPONSES, CarPublic, CarTokenPublic, CommandPublic, car_public
 
-router = APIRouter(prefix="/api/cars", tags=["cars"], dependencies=Operator)
+router = APIRouter(prefix="/api/cars", tags=["cars"], dependencies=Operator, responses=ERROR_RESPONSES)
 
 _EXAMPLES: dict[str, Any] = {
     "set_mode": {"value": {"kind": "set_mode", "mode": "user"}},

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Body, HTTPException, Query, status
 from server.db import DELETED, RECORDING
 from server.deps import DbDep, JobsDep, Operator
 from server.jobs import JobNotActive, JobNotFound
-from server.models import JobLog, JobPublic, TrainJobCreate
+from server.models import ERROR_RESPONSES, JobLog, JobPublic, TrainJobCreate
 
-router = APIRouter(prefix="/api/jobs", tags=["jobs"], dependencies=Operator)
+router = APIRouter(prefix="/api/jobs", tags=["jobs"], dependencies=Operator, responses=ERROR_RESPONSES)
 
 _EXAMPLES: dict[str, Any] = {
     "linear": {

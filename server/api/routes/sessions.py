@@ -14,6 +14,7 @@ from drivelab.core.events import Event, EventKind, EventSource
 from server.db import DELETED, SessionRow
 from server.deps import DbDep, HubDep, Operator, ReadersDep, RecorderDep
 from server.models import (
+    ERROR_RESPONSES,
     EventPage,
     EventPublic,
     FrameMarks,
@@ -25,7 +26,9 @@ from server.models import (
 )
 from server.recorder import AlreadyRecording, NotRecording, SessionBusy, SessionMissing
 
-router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=Operator)
+router = APIRouter(
+    prefix="/api/sessions", tags=["sessions"], dependencies=Operator, responses=ERROR_RESPONSES
+)
 
 
 def _row(db: DbDep, session_id: str, *, deleted_ok: bool = False) -> SessionRow:

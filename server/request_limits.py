@@ -1,0 +1,102 @@
+"""Refuse before reading: an ASGI middleware that authenticates REST requests and bounds their bodies
+before the app reads a byte of them.
+
+FastAPI reads and parses a request body before its dependencies run, so a 200 MB body without a token
+used to be read into memory before its 401, and malformed JSON without a token got 422. Here every
+/api/ request except the public ones must carry the operator token (401 first, whatever the body), and
+a body larger than its route's limit is refused with 413 — by its Content-Length before reading, or
+while it streams in. The app then gets the (bounded) body replayed. Websockets authenticate themselves.
+Error bodies have the one shape of the API: {"detail": "..."}.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Awaitable, Callable, MutableMapping, Sequence
+from typing import Any
+
+from drivelab.core.errors import AuthError
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+PUBLIC_PATHS = frozenset({"/api/health"})
+DEFAULT_BODY_LIMIT = 1024 * 1024  # JSON bodies of this API are small (a mark list of 10^5 indexes fits)
+# (method, path prefix) -> body limit in bytes, most specific first; routes that take files go here.
+BODY_LIMITS: tuple[tuple[str, str, int], ...] = (
+    ("POST", "/api/sessions/", 16 * 1024 * 1024),  # mark lists of up to 10^6 indexes
+)
+
+
+def body_limit(method: str, path: str) -> int:
+    for m, prefix, limit in BODY_LIMITS:
+        if method == m and path.startswith(prefix):
+            return limit
+    return DEFAULT_BODY_LIMIT
+
+
+async def _answer(send: Send, status: int, detail: str, extra: Sequence[tuple[bytes, bytes]] = ()) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *extra]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+class RefuseBeforeReading:
+    """The middleware (app.add_middleware); the operator token is the app's (`app.state.tokens`)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or not path.startswith("/api/") or path in PUBLIC_PATHS:
+            await self.app(scope, receive, send)
+            return
+        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        auth = headers.get(b"authorization", b"").decode("latin-1")
+        scheme, _, token = auth.partition(" ")
+        try:
+            scope["app"].state.tokens.check_operator(token.strip() if scheme.lower() == "bearer" else None)
+        except AuthError as exc:
+            await _answer(send, 401, str(exc), [(b"www-authenticate", b"Bearer")])
+            return  # the body is never read
+        limit = body_limit(scope.get("method", "GET"), path)
+        declared = headers.get(b"content-length")
+        if declared is not None:
+            try:
+                too_big = int(declared) > limit
+            except ValueError:
+                await _answer(send, 400, "Content-Length is not a number")
+                return
+            if too_big:
+                await _answer(send, 413, f"request body over {limit} bytes for {path}")
+                return
+        chunks: list[bytes] = []
+        size = 0
+        while True:  # read the (bounded) body here, then replay it to the app
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                await _answer(send, 413, f"request body over {limit} bytes for {path}")
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()  # after the body: the disconnect, when it comes
+
+        await self.app(scope, replay, send)
