@@ -97,6 +97,7 @@ def run_car(args: argparse.Namespace) -> int:
     from car_agent.pilots.modes import ModePilotError
     from car_agent.pilots.onnx import ModelLoadError, load_model_dir
     from drivelab.core.types import CarBackend, Clock, Pilot
+    from drivelab.core.wire import Mode
 
     if not args.token:
         print("drivelab car: --token (or $DRIVELAB_CAR_TOKEN) is required", file=sys.stderr)
@@ -128,11 +129,13 @@ def run_car(args: argparse.Namespace) -> int:
             except DonkeyError as exc:
                 print(f"drivelab car: donkey: {exc}", file=sys.stderr)
                 return 2
+        mode: Mode = args.mode or ("teacher" if is_sim else "user")  # argparse checked the choices
         config = AgentConfig(
             car_id=args.car_id or ("sim-1" if is_sim else socket.gethostname().split(".")[0]),
             backend=args.backend,
             hz=args.hz,
-            mode=args.mode or ("teacher" if is_sim else "user"),
+            # a pilot mode needs the model: start in user mode, load --model, then switch (below)
+            mode="user" if mode in ("pilot_steering", "pilot") else mode,
             throttle=args.throttle,
             armed_at_start=is_sim if args.arm is None else args.arm,
             heartbeat_timeout_s=args.heartbeat_timeout,
@@ -150,6 +153,7 @@ def run_car(args: argparse.Namespace) -> int:
         )
         if args.model:
             agent.pilot.swap_model(load_model_dir(args.model))
+        agent.pilot.set_mode(mode)  # ModePilotError for a pilot mode without --model
     except (ValueError, ModelLoadError, ModePilotError) as exc:
         print(f"drivelab car: {exc}", file=sys.stderr)
         return 2

@@ -224,7 +224,7 @@ class CarHub:
             self._update_rate(link, now)
             link.last_seq = h.seq
             link.latency_ms = h.latency_ms
-            live = LiveFrame(link.car_id, h, frame.jpeg, active.frames if active else None, link.fps)
+            live = LiveFrame(link.car_id, boot, h, frame.jpeg, active.frames if active else None, link.fps)
             link.latest = live
             for v in self.viewers:
                 v.offer_frame(live)

@@ -13,12 +13,19 @@ from drivelab.core.viewer import ViewerFrame, encode_viewer_frame
 class LiveFrame:
     """The latest frame of a car; the viewer message is built once, on first demand."""
 
-    __slots__ = ("_message", "car_id", "fps", "header", "jpeg", "received", "recording_frames")
+    __slots__ = ("_message", "boot_id", "car_id", "fps", "header", "jpeg", "received", "recording_frames")
 
     def __init__(
-        self, car_id: str, header: wire.FrameHeader, jpeg: bytes, recording_frames: int | None, fps: float
+        self,
+        car_id: str,
+        boot_id: str,
+        header: wire.FrameHeader,
+        jpeg: bytes,
+        recording_frames: int | None,
+        fps: float,
     ) -> None:
         self.car_id = car_id
+        self.boot_id = boot_id
         self.header = header
         self.jpeg = jpeg
         self.received = time.time()
@@ -31,6 +38,7 @@ class LiveFrame:
         return ViewerFrame(
             **self.header.model_dump(),
             car_id=self.car_id,
+            boot_id=self.boot_id,
             fps=round(self.fps, 2),
             recording_frames=self.recording_frames,
             server_time=self.received,

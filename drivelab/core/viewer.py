@@ -62,6 +62,7 @@ class ViewerFrame(wire.FrameHeader):
     """Header of a live frame: the car's frame header exactly as received, and the server's view of it."""
 
     car_id: wire.Ident
+    boot_id: wire.Ident  # the car process's boot: seqs restart from 1 when it changes
     fps: float
     recording_frames: int | None  # frames in the car's recording session, None when not recording
     server_time: float  # unix seconds when the server received the frame

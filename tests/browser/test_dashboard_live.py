@@ -254,3 +254,19 @@ def test_dashboard_reconnects_after_a_server_restart(page: Any, stack: LiveStack
     expect(card.get_by_test_id("car-link")).to_have_text("car online", timeout=LIVE_TIMEOUT_MS)
     seq = wait_number(page, card, "frame-seq", ">=", 0)
     wait_number(page, card, "frame-seq", ">", seq)
+
+
+def test_the_chart_goes_on_after_the_car_restarts(page: Any, stack: LiveStack) -> None:
+    """A restarted car counts frames from 1 again; the chart used to freeze until seq caught up."""
+    card = open_dashboard(page, stack)
+    chart = card.get_by_test_id("chart")
+    wait_number(page, card, "frame-seq", ">", 30)
+    before = int(chart.get_attribute("data-last-seq") or "0")
+    assert before > 30
+    stack.stop_car(stack.procs[1])  # the stack's car process (procs[0] is the server)
+    stack.start_car(stack.car_id)  # a new boot of the same car id: its seqs restart from 1; it stays on
+    page.wait_for_function(
+        "([el, before]) => { const s = Number(el.dataset.lastSeq); return s > 0 && s < before; }",
+        arg=[chart.element_handle(), before],
+        timeout=LIVE_TIMEOUT_MS,
+    )

@@ -51,7 +51,9 @@ JPEG = bytes([255, 216, 1, 2, 255, 217])
 def _viewer_frame() -> bytes:
     """A live frame exactly as the server encodes it (drivelab.core.viewer)."""
     h = wire.FrameHeader(seq=41, capture_time=2.5, steering=0.25, throttle=0.3, mode="teacher", label=0.2)
-    vf = viewer.ViewerFrame(**h.model_dump(), car_id="sim-1", fps=20.0, recording_frames=7, server_time=1.0)
+    vf = viewer.ViewerFrame(
+        **h.model_dump(), car_id="sim-1", boot_id="b1", fps=20.0, recording_frames=7, server_time=1.0
+    )
     return viewer.encode_viewer_frame(vf, JPEG)
 
 

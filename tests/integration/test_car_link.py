@@ -186,3 +186,24 @@ def test_drivelab_car_refuses_a_missing_token(live_server: Any) -> None:
     cmd = [sys.executable, "-m", "drivelab", "car", "--server", live_server.base_url]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2 and "--token" in out.stderr
+
+
+def test_drivelab_car_starts_in_a_pilot_mode_with_its_model(live_server: Any, tmp_path: Any) -> None:
+    """`--model M --mode pilot_steering` used to exit 2: the mode was set before the model was loaded."""
+    from tests.unit.car.onnx_models import card_for, mean_model
+
+    model = mean_model("NHWC", 1, 120, 160)
+    (tmp_path / "model.onnx").write_bytes(model)
+    (tmp_path / "card.json").write_text(json.dumps(card_for(model, model_id="m-cli")))
+    env = {**os.environ, "DRIVELAB_CAR_TOKEN": live_server.car_token("sim-m")}
+    base = [sys.executable, "-m", "drivelab", "car", "--server", live_server.base_url, "--backend", "sim"]
+    cmd = [*base, "--car-id", "sim-m", "--max-frames", "20", "--json", "--model", str(tmp_path)]
+    out = subprocess.run(
+        [*cmd, "--mode", "pilot_steering"], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    car = car_public(live_server.base_url, live_server.headers, "sim-m")
+    assert car is not None and car["mode"] == "pilot_steering" and car["model_id"] == "m-cli"
+    no_model = [*base, "--car-id", "sim-n", "--max-frames", "5", "--mode", "pilot"]
+    out = subprocess.run(no_model, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "model" in out.stderr

@@ -59,6 +59,7 @@ export class CarCard {
     this.car = null;
     this.busy = new Set(); // controls with a command in flight: not overwritten by server state
     this.lastChartSeq = -1;
+    this.lastBoot = null;
     this.imageUrl = null;
     this.imageLoading = false;
     this.pendingJpeg = null;
@@ -227,8 +228,15 @@ export class CarCard {
     if (typeof t.fps === "number") el.fps.textContent = fmt(t.fps, 1);
     if (typeof t.latency_ms === "number") el.latency.textContent = fmt(t.latency_ms, 0);
     if (typeof t.recording_frames === "number") el["record-frames"].textContent = String(t.recording_frames);
+    if (typeof t.boot_id === "string" && t.boot_id !== this.lastBoot) {
+      // A new car process counts frames from 1 again: without this the chart froze until seq caught up.
+      this.lastBoot = t.boot_id;
+      this.lastChartSeq = -1;
+      this.chart.clear();
+    }
     if (Number.isInteger(t.seq) && t.seq > this.lastChartSeq) {
       this.lastChartSeq = t.seq;
+      this.el.chart.dataset.lastSeq = String(t.seq); // what the chart shows last (tests read it)
       this.chart.push({ steering: t.steering, pilot_steering: t.pilot_steering, label: t.label, throttle: t.throttle });
     }
   }

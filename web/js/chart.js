@@ -17,6 +17,12 @@ export class RollingChart {
     this.drawPending = false;
   }
 
+  /** Forget every sample (a restarted car: its frames start again from seq 1). */
+  clear() {
+    this.samples = [];
+    this.draw();
+  }
+
   /** Add one telemetry sample; values may be null when unknown. */
   push(sample, tMs = performance.now()) {
     this.samples.push({ t: tMs, ...sample });

@@ -41,14 +41,17 @@ def test_browser_messages_are_validated() -> None:
 def test_live_frames_use_the_car_framing_and_carry_the_car_header_as_is() -> None:
     h = wire.FrameHeader(seq=7, capture_time=1.5, steering=0.25, throttle=0.4, label=0.2, mode="teacher")
     vf = viewer.ViewerFrame(
-        **h.model_dump(), car_id="sim-1", fps=19.5, recording_frames=None, server_time=9.0
+        **h.model_dump(), car_id="sim-1", boot_id="b1", fps=19.5, recording_frames=None, server_time=9.0
     )
     data = viewer.encode_viewer_frame(vf, JPEG)
     assert data[:4] == wire.FRAME_MAGIC and data[4] == wire.PROTOCOL_VERSION
     back, jpeg = viewer.decode_viewer_frame(data)
     assert back == vf and jpeg == JPEG
     assert (
-        wire.FrameHeader(**back.model_dump(exclude={"car_id", "fps", "recording_frames", "server_time"})) == h
+        wire.FrameHeader(
+            **back.model_dump(exclude={"car_id", "boot_id", "fps", "recording_frames", "server_time"})
+        )
+        == h
     )
     with pytest.raises(wire.VersionMismatch):
         viewer.decode_viewer_frame(data[:4] + bytes([wire.PROTOCOL_VERSION + 1]) + data[5:])
