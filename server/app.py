@@ -93,6 +93,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             commit_interval_s=settings.commit_interval_s,
             ack_interval_s=settings.ack_interval_s,
             max_unsynced_bytes=settings.car_max_unsynced_bytes,
+            session_interrupt_after_s=settings.session_interrupt_after_s,
         )
         readers = SessionReaders()
         job_manager = JobManager(

@@ -206,6 +206,62 @@ def add_commands(sub: Any) -> None:
     )
     _add_server_args(up, host="127.0.0.1", port=8000)
     up.set_defaults(func=run_up)
+    trash = sub.add_parser("trash", help="the server's trash of deleted sessions")
+    trash_sub = trash.add_subparsers(dest="trash_command", required=True)
+    purge = trash_sub.add_parser(
+        "purge",
+        help="delete trashed sessions for good (asks the running server)",
+        description="Delete sessions in the server's trash for good: all of them, or --session-id ones, "
+        "deleted at least --older-than-days ago. The token is $DRIVELAB_OPERATOR_TOKEN or the data dir's.",
+    )
+    purge.add_argument("--server", default="http://127.0.0.1:8000", help="the server's URL")
+    purge.add_argument("--data-dir", type=Path, default=Path(".drivelab"), help="where tokens.json lies")
+    purge.add_argument("--session-id", action="append", help="only this session (repeatable)")
+    purge.add_argument("--older-than-days", type=float, default=0.0, help="only those deleted this long ago")
+    purge.add_argument("--yes", action="store_true", help="really delete (cannot be undone)")
+    purge.set_defaults(func=run_trash_purge)
+
+
+def run_trash_purge(args: argparse.Namespace) -> int:
+    """`drivelab trash purge`: ask the running server to delete trashed sessions for good."""
+    import json
+    import os
+    import urllib.error
+    import urllib.request
+
+    token = os.environ.get("DRIVELAB_OPERATOR_TOKEN")
+    if not token:
+        try:
+            token = json.loads((args.data_dir / "tokens.json").read_text())["operator"]
+        except (OSError, ValueError, KeyError) as exc:
+            print(
+                f"drivelab trash purge: no operator token ($DRIVELAB_OPERATOR_TOKEN or {exc})",
+                file=sys.stderr,
+            )
+            return 2
+    if not args.yes:
+        print("drivelab trash purge: this deletes trashed sessions for good; add --yes", file=sys.stderr)
+        return 2
+    body = {"confirm": "purge", "older_than_s": args.older_than_days * 86400.0}
+    if args.session_id:
+        body["session_ids"] = args.session_id
+    req = urllib.request.Request(
+        f"{args.server.rstrip('/')}/api/sessions/trash/purge",
+        data=json.dumps(body).encode(),
+        headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"},
+        method="POST",
+    )
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            purged = json.loads(r.read())["purged"]
+    except urllib.error.HTTPError as exc:
+        print(f"drivelab trash purge: {exc.code} {exc.read().decode(errors='replace')}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"drivelab trash purge: cannot reach {args.server}: {exc}", file=sys.stderr)
+        return 1
+    print(f"purged {len(purged)} session(s)" + (": " + ", ".join(purged) if purged else ""))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,6 +11,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 RECORDING = "recording"
+INTERRUPTED = "interrupted"  # its car has been gone a while: closed, and resumed if the car comes back
 STOPPED = "stopped"
 DELETED = "deleted"
 
@@ -123,10 +124,23 @@ class Database:
             return list(s.scalars(q))
 
     def recording_session_for(self, car_id: str) -> SessionRow | None:
-        """The car's session still marked recording (e.g. left open by a crash), if any."""
+        """The car's session to resume: still marked recording (left open by a crash) or interrupted."""
         with self.session() as s:
-            q = select(SessionRow).where(SessionRow.car_id == car_id, SessionRow.status == RECORDING)
+            q = select(SessionRow).where(
+                SessionRow.car_id == car_id, SessionRow.status.in_((RECORDING, INTERRUPTED))
+            )
             return s.scalars(q.order_by(SessionRow.started_at.desc())).first()
+
+    def sessions_with_status(self, status: str) -> list[SessionRow]:
+        with self.session() as s:
+            return list(s.scalars(select(SessionRow).where(SessionRow.status == status)))
+
+    def remove_session(self, session_id: str) -> None:
+        """Forget a session for good (after its files were purged)."""
+        with self.session() as s:
+            row = s.get(SessionRow, session_id)
+            if row is not None:
+                s.delete(row)
 
     def update_progress(
         self, session_id: str, frame_count: int, first: float | None, last: float | None

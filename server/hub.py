@@ -120,6 +120,7 @@ class CarHub:
         commit_interval_s: float = 0.005,
         ack_interval_s: float = 0.05,
         max_unsynced_bytes: int = 32 * 1024 * 1024,
+        session_interrupt_after_s: float = 60.0,
     ) -> None:
         self.recorder = recorder
         self.cars: dict[str, CarLink] = {}
@@ -129,6 +130,8 @@ class CarHub:
         self.commit_interval_s = commit_interval_s
         self.ack_interval_s = ack_interval_s
         self.max_unsynced_bytes = max_unsynced_bytes
+        self.session_interrupt_after_s = session_interrupt_after_s
+        self._gone_since: dict[str, float] = {}  # car id -> time.monotonic() its link dropped
         self._dirty = asyncio.Event()
         self._acks: set[str] = set()  # cars with frames to acknowledge
         self._tasks: list[asyncio.Task[None]] = []
@@ -140,6 +143,7 @@ class CarHub:
         self._tasks = [
             asyncio.create_task(self._commit_loop(), name="hub-commit"),
             asyncio.create_task(self._heartbeat_loop(), name="hub-heartbeat"),
+            asyncio.create_task(self._lifecycle_loop(), name="hub-lifecycle"),
         ]
 
     async def stop(self) -> None:
@@ -175,6 +179,7 @@ class CarHub:
         link.model_id = hello.model_id
         link.clock_offset_s = hello.clock_offset_s
         link.connected = True
+        self._gone_since.pop(hello.car_id, None)
         link.out = out
         link.close = close
         link.last_seen = time.time()
@@ -196,6 +201,7 @@ class CarHub:
         """The car's socket closed (only if this queue is still the car's current link)."""
         if link.out is out:
             self._drop_link(link)
+            self._gone_since[link.car_id] = time.monotonic()
             log.info("car %s disconnected", link.car_id)
             self.broadcast_cars()
 
@@ -477,6 +483,18 @@ class CarHub:
             link.ack_pending = True
             self._acks.add(link.car_id)
             asyncio.get_running_loop().call_later(self.ack_interval_s or 0.1, self._dirty.set)
+
+    async def _lifecycle_loop(self) -> None:
+        """Close as interrupted the sessions whose car has been gone session_interrupt_after_s."""
+        while True:
+            await asyncio.sleep(min(1.0, self.session_interrupt_after_s / 4))
+            try:
+                rows = await self.recorder.interrupt_stale(self._gone_since, self.session_interrupt_after_s)
+            except Exception:  # never end the loop: a later round may succeed
+                log.exception("lifecycle loop: could not interrupt stale sessions")
+                continue
+            if rows:
+                self.broadcast_cars()
 
     async def _heartbeat_loop(self) -> None:
         """Heartbeat every connected car; the car's watchdog stops it when these stop."""

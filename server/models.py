@@ -88,7 +88,7 @@ class SessionPublic(BaseModel):
 
     session_id: str
     car_id: str
-    status: Literal["recording", "stopped", "deleted"]
+    status: Literal["recording", "interrupted", "stopped", "deleted"]
     source: str
     mode: str | None
     model_id: str | None
@@ -117,6 +117,19 @@ class SessionPublic(BaseModel):
             stopped_at=row.stopped_at,
             deleted_at=row.deleted_at,
         )
+
+
+class TrashPurge(BaseModel):
+    """Which trashed sessions to delete for good: all (session_ids null) or those named, if old enough."""
+
+    model_config = ConfigDict(extra="forbid")
+    confirm: Literal["purge"]  # purging cannot be undone: say so
+    session_ids: Annotated[list[Ident], Field(max_length=10_000)] | None = None
+    older_than_s: Annotated[float, Field(ge=0.0)] = 0.0
+
+
+class TrashPurged(BaseModel):
+    purged: list[str]
 
 
 class FramePublic(StoredFrame):

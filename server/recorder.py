@@ -12,6 +12,7 @@ import asyncio
 import logging
 import os
 import secrets
+import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -22,7 +23,7 @@ from drivelab.core import recording as rec
 from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
 from drivelab.core.events import Event
 from drivelab.core.wire import CarState, FrameHeader, InvalidValue
-from server.db import DELETED, RECORDING, STOPPED, Database, SessionRow
+from server.db import DELETED, INTERRUPTED, RECORDING, STOPPED, Database, SessionRow
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,7 @@ class Recorder:
         self._opening: set[str] = set()  # cars whose start or resume is in the pool
         self._closing: dict[str, asyncio.Future[None]] = {}  # cars whose stop is closing the writer
         self._progress_at = time.monotonic()
+        self._started = time.monotonic()
 
     # ---- lifecycle ----------------------------------------------------------------------------------
 
@@ -176,6 +178,8 @@ class Recorder:
             log.error("car %s: cannot resume session %s (%s); marking it stopped", car_id, row.id, exc)
             self.db.set_status(row.id, STOPPED)
             return None
+        if row.status != RECORDING:
+            self.db.set_status(row.id, RECORDING)  # an interrupted session goes on now its car is back
         log.info("car %s: resumed session %s at frame %d", car_id, row.id, writer.count)
         return ActiveRecording(
             row.id, car_id, writer, first_capture=row.first_capture_time, last_capture=row.last_capture_time
@@ -223,8 +227,8 @@ class Recorder:
             self._pool, lambda: rec.append_events(row.path, rest, wall_time=time.time())
         )
 
-    async def stop(self, car_id: str) -> SessionRow:
-        """Commit and close the car's session; raises NotRecording."""
+    async def stop(self, car_id: str, *, status: str = STOPPED) -> SessionRow:
+        """Commit and close the car's session as `status` (stopped, or interrupted); raises NotRecording."""
         active = self.active.pop(car_id, None)
         if active is None:
             raise NotRecording(f"car {car_id} is not recording")
@@ -236,7 +240,28 @@ class Recorder:
             await closing
         finally:
             self._closing.pop(car_id, None)
-        return await loop.run_in_executor(self._pool, self._finish, active)
+        return await loop.run_in_executor(self._pool, self._finish, active, status)
+
+    async def interrupt_stale(self, car_gone_since: dict[str, float], after_s: float) -> list[SessionRow]:
+        """Close as `interrupted` the recordings whose car has been gone for `after_s` (car_gone_since:
+        car id -> time.monotonic() when its link dropped), and the sessions a crash left marked recording
+        whose car has not come back since; each resumes when its car reconnects."""
+        now = time.monotonic()
+        out = [
+            await self.stop(car_id, status=INTERRUPTED)
+            for car_id in list(self.active)
+            if car_id in car_gone_since and now - car_gone_since[car_id] >= after_s
+        ]
+        if now - self._started >= after_s:
+            loop = asyncio.get_running_loop()
+            for row in await loop.run_in_executor(self._pool, self.db.sessions_with_status, RECORDING):
+                if row.car_id not in self.active and row.car_id not in self._opening:
+                    out.append(await loop.run_in_executor(self._pool, self._close_orphan, row, INTERRUPTED))
+        for row in out:
+            log.info(
+                "session %s of car %s interrupted: its car has been gone %.0f s", row.id, row.car_id, after_s
+            )
+        return out
 
     async def wait_closed(self, car_ids: Iterable[str]) -> None:
         """Until the stops in progress of these cars have closed their writers (synced the last frames)."""
@@ -250,13 +275,13 @@ class Recorder:
         except Exception:
             log.exception("could not record session progress")
 
-    def _finish(self, active: ActiveRecording) -> SessionRow:
+    def _finish(self, active: ActiveRecording, status: str = STOPPED) -> SessionRow:
         self.db.update_progress(
             active.session_id, active.writer.count, active.first_capture, active.last_capture
         )
-        row = self.db.set_status(active.session_id, STOPPED)
+        row = self.db.set_status(active.session_id, status)
         assert row is not None
-        log.info("session %s stopped with %d frames", active.session_id, row.frame_count)
+        log.info("session %s %s with %d frames", active.session_id, status, row.frame_count)
         return row
 
     async def stop_session(self, session_id: str) -> SessionRow:
@@ -268,17 +293,17 @@ class Recorder:
         row = await loop.run_in_executor(self._pool, self.db.get_session, session_id)  # not on the loop
         if row is None or row.status == DELETED:
             raise SessionMissing(f"no session {session_id}")
-        if row.status != RECORDING:
+        if row.status not in (RECORDING, INTERRUPTED):
             raise NotRecording(f"session {session_id} is not recording")
         return await loop.run_in_executor(self._pool, self._close_orphan, row)
 
-    def _close_orphan(self, row: SessionRow) -> SessionRow:
+    def _close_orphan(self, row: SessionRow, status: str = STOPPED) -> SessionRow:
         with rec.SessionReader(row.path) as r:
             n = len(r)
             first = r.record(0, with_jpeg=False).capture_time if n else None
             last = r.record(-1, with_jpeg=False).capture_time if n else None
         self.db.update_progress(row.id, n, first, last)
-        out = self.db.set_status(row.id, STOPPED)
+        out = self.db.set_status(row.id, status)
         assert out is not None
         return out
 
@@ -352,10 +377,11 @@ class Recorder:
         row = self.db.get_session(session_id)
         if row is None or row.status == DELETED:
             raise SessionMissing(f"no session {session_id}")
-        if row.status == RECORDING:
+        if row.status == RECORDING or any(a.session_id == session_id for a in self.active.values()):
             raise SessionBusy(f"session {session_id} is recording; stop it first")
         src = Path(row.path)
         dst = self.trash_dir / session_id
+        self.trash_dir.mkdir(parents=True, exist_ok=True)  # someone may have removed the trash folder
         if src.exists():
             os.rename(src, dst)
         out = self.db.set_status(session_id, DELETED, path=str(dst))
@@ -368,11 +394,33 @@ class Recorder:
         if row is None or row.status != DELETED:
             raise SessionMissing(f"no deleted session {session_id}")
         dst = self.sessions_dir / session_id
-        if Path(row.path).exists():
-            os.rename(row.path, dst)
+        if not Path(row.path).exists():
+            raise SessionMissing(f"session {session_id}: its files are gone from the trash ({row.path})")
+        os.rename(row.path, dst)
         out = self.db.set_status(session_id, STOPPED, path=str(dst))
         assert out is not None
         return out
+
+    def purge(self, session_ids: Iterable[str] | None = None, older_than_s: float = 0.0) -> list[str]:
+        """Delete for good the trashed sessions (all, or those named) deleted at least `older_than_s`
+        ago: their folders are removed and their rows forgotten. Returns the purged ids."""
+        wanted = None if session_ids is None else set(session_ids)
+        now = time.time()
+        purged = []
+        for row in self.db.sessions_with_status(DELETED):
+            if wanted is not None and row.id not in wanted:
+                continue
+            if now - (row.deleted_at or now) < older_than_s:
+                continue
+            path = Path(row.path)
+            if path.exists():
+                if path.resolve().parent != self.trash_dir.resolve():  # never outside the trash
+                    log.error("session %s: trashed path %s is not in the trash; not purged", row.id, path)
+                    continue
+                shutil.rmtree(path)
+            self.db.remove_session(row.id)
+            purged.append(row.id)
+        return purged
 
     def close(self) -> None:
         """Stop every recording (sync, close, mark stopped) and shut the thread pool down.

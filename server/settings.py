@@ -44,6 +44,8 @@ class ServerSettings(BaseSettings):
     car_bytes_per_s: float = Field(8 * 1024 * 1024, gt=0.0)
     car_close_after_s: float = Field(5.0, gt=0.0, le=600.0)
     car_max_unsynced_bytes: int = Field(32 * 1024 * 1024, ge=1024 * 1024)
+    # A recording whose car has been gone this long is closed as `interrupted` (resumed when it returns).
+    session_interrupt_after_s: float = Field(60.0, gt=0.0, le=86_400.0)
     # Training jobs: how many trainer processes run at once (the rest wait in a FIFO queue), the torch
     # CPU threads each gets (None: the trainer's default), and SIGTERM -> SIGKILL grace on cancel.
     job_concurrency: int = Field(1, ge=1, le=16)

@@ -22,6 +22,8 @@ from server.models import (
     FramePage,
     SessionCreate,
     SessionPublic,
+    TrashPurge,
+    TrashPurged,
     frame_public,
 )
 from server.recorder import AlreadyRecording, NotRecording, SessionBusy, SessionMissing
@@ -57,6 +59,14 @@ async def start_session(body: SessionCreate, hub: HubDep, recorder: RecorderDep)
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     hub.notify_recording(body.car_id, row.id, True)
     return SessionPublic.from_row(row)
+
+
+@router.post("/trash/purge", response_model=TrashPurged)
+async def purge_trash(body: TrashPurge, recorder: RecorderDep) -> TrashPurged:
+    """Delete trashed sessions for good (their folders and rows): all, or those named, if old enough.
+    Sessions not in the trash are left alone. This cannot be undone."""
+    ids = await asyncio.to_thread(recorder.purge, body.session_ids, body.older_than_s)
+    return TrashPurged(purged=ids)
 
 
 @router.post("/{session_id}/stop", response_model=SessionPublic)
