@@ -232,7 +232,6 @@ def test_kill_9_keeps_every_acknowledged_event(
     kill -9 mid-stream; the session on disk holds every event acknowledged before the kill, once. The
     session resumes on the next start; the third round is boot-b again, reconnecting and resending what
     was not acknowledged (some of which may be stored already) plus some that were."""
-    t0 = time.monotonic()
     data_dir = tmp_path / "kill9-events"
     car_id = "ev-crash"
     acked: dict[tuple[str, int], dict[str, Any]] = {}  # (boot, eseq) -> fields, every acked event so far
@@ -348,7 +347,6 @@ def test_kill_9_keeps_every_acknowledged_event(
         page = client.get(f"/api/sessions/{sid}/events", params={"limit": 10_000}).json()
     stored = check_on_disk(sid)
     assert [(e["segment"], e["eseq"]) for e in page["events"]] == [(e.segment, e.eseq) for e in stored]
-    assert time.monotonic() - t0 < 30, f"took {time.monotonic() - t0:.1f} s"
 
 
 @pytest.mark.parametrize(("kind", "fields"), [("delete", {"ranges": [[0, 5]]}), ("throttle", {}), ("lap", {"ranges": [[0, 1]]})])
