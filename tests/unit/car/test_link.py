@@ -184,3 +184,32 @@ def test_events_from_many_threads_are_numbered_in_queue_order() -> None:
     assert eseqs == list(range(1, 801))
     link._ack_events(500)
     assert [e.eseq for e in link.pending_events()] == list(range(501, 801))
+
+
+def test_acks_for_another_car_or_boot_release_nothing(server: WireServer) -> None:
+    """A frame_ack or event_ack names its car and boot: one for another boot (an old connection's, a
+    confused server's) must not make this car drop frames or events that were never stored."""
+    from drivelab.core.events import Event, EventKind, EventSource
+
+    server.acking.clear()
+    spool = Spool()
+    link = make_link(server, spool)
+    link.start()
+    try:
+        server.wait_for(lambda: server.log.hellos, what="hello")
+        for seq in range(1, 6):
+            spool.add(seq, frame(seq))
+        link.notify_frames()
+        link.send_event(Event(kind=EventKind.INFO, source=EventSource.CAR))
+        server.wait_for(lambda: len(server.log.frames) >= 5 or None, what="frames sent")
+        for car_id, boot_id in (("car-1", "old-boot"), ("car-2", "boot-1")):
+            server.send(wire.FrameAck(car_id=car_id, boot_id=boot_id, seq=5))
+            server.send(wire.EventAck(car_id=car_id, boot_id=boot_id, eseq=1))
+        server.send(wire.Heartbeat(server_time=time.time()))  # processed after the acks above
+        time.sleep(0.3)
+        assert len(spool) == 5 and len(link.pending_events()) == 1
+        server.send(wire.FrameAck(car_id="car-1", boot_id="boot-1", seq=5))
+        server.send(wire.EventAck(car_id="car-1", boot_id="boot-1", eseq=1))
+        server.wait_for(lambda: (len(spool) == 0 and not link.pending_events()) or None, what="released")
+    finally:
+        link.close()

@@ -168,3 +168,25 @@ def test_invalid_configuration_is_refused() -> None:
         DelayConfig(artificial_delay_s=float("nan"))
     with pytest.raises(ValueError, match="hz"):
         DriveLoop(RecordingBackend(ManualClock()), lambda o: STOP, ManualClock(), hz=0)
+
+
+def test_every_way_out_of_the_loop_stops_the_car() -> None:
+    """The stop in `finally` is the one safety rule: a loop that ends normally, or by an exception from
+    inside it, leaves the actuators stopped (a mutant without it survived the suite before)."""
+    clock = ManualClock()
+    backend = RecordingBackend(clock)
+    DriveLoop(backend, lambda o: Command(0.3, 0.5), clock).run(max_frames=3)
+    assert backend.applied[-1][1] == Command(0.3, 0.5) and backend.stops == 1  # ended: stopped after
+
+    class Interrupted(BaseException):  # what Ctrl-C (KeyboardInterrupt) does to the loop
+        pass
+
+    def pilot(obs: Observation) -> Command:
+        if obs.seq == 3:
+            raise Interrupted
+        return Command(0.3, 0.5)
+
+    backend = RecordingBackend(clock)
+    with pytest.raises(Interrupted):
+        DriveLoop(backend, pilot, clock).run(max_frames=10)
+    assert backend.stops == 1
