@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 # Order is the order in `drivelab --help`.
-COMMAND_MODULES = ("car_agent.cli", "drivelab.sim.cli", "server.cli", "trainer.cli")
+COMMAND_MODULES = ("car_agent.cli", "drivelab.sim.cli", "server.cli", "trainer.cli", "drivelab.repair_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

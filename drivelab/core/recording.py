@@ -10,7 +10,9 @@ A session is a folder::
 Each record is ``RECORD_PREFIX`` (magic, header length, payload length, CRC-32) + UTF-8 JSON header + the
 payload: for a frame the JPEG bytes exactly as received, for an event nothing. The CRC covers both lengths,
 the header and the payload, so a torn or zero-filled tail after ``kill -9`` or a power cut is recognised
-and ignored by the reader and truncated when a writer reopens the session. ``SessionWriter.sync()`` makes
+and ignored by the reader and truncated when a writer reopens the session; a damaged record in the middle
+of a file (a flipped bit) is skipped by resyncing to the next valid record, reported, and never truncated
+(``check_session`` / ``repair_session`` report and salvage a damaged session). ``SessionWriter.sync()`` makes
 everything appended so far durable (write + fdatasync, frames and events), which lets a server commit a
 whole batch with one fsync per file and then acknowledge it.
 
@@ -36,16 +38,18 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import struct
+import tempfile
 import threading
 import time
 import zlib
 from array import array
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import TracebackType, UnionType
-from typing import Annotated, Any, Union, get_args, get_origin
+from typing import Annotated, Any, NamedTuple, Union, get_args, get_origin
 
 import numpy as np
 from pydantic import Field, ValidationError
@@ -55,6 +59,7 @@ from drivelab.core.events import (
     Event,
     EventKind,
     EventSource,
+    Range,
     StoredEvent,
     chunk_ranges,
     merge_ranges,
@@ -223,7 +228,10 @@ def _data_name(n: int) -> str:
 
 def _pack(header: dict[str, Any], payload: bytes = b"") -> bytes:
     """One record: prefix + compact JSON header + payload."""
-    hb = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
+    try:  # UTF-8, not \u escapes: a lone surrogate (which no reader accepts back) fails here, not on read
+        hb = json.dumps(header, separators=(",", ":"), allow_nan=False, ensure_ascii=False).encode()
+    except UnicodeEncodeError as exc:
+        raise InvalidRecordError(f"a text field is not valid Unicode: {exc.reason}") from None
     if len(hb) > MAX_HEADER_BYTES:
         raise InvalidRecordError(f"header of {len(hb)} bytes exceeds {MAX_HEADER_BYTES}")
     lengths = _LENGTHS.pack(len(hb), len(payload))
@@ -275,54 +283,165 @@ def _write_durably(fd: int, data: bytes) -> None:
 
 @dataclass
 class _Scan:
-    """Valid records of one data file: offsets and lengths, plus where the valid part ends."""
+    """Valid records of one file: offsets and lengths, the damage skipped, and where the valid part ends."""
 
     offsets: array = field(default_factory=lambda: array("q"))
     header_lens: array = field(default_factory=lambda: array("I"))
     jpeg_lens: array = field(default_factory=lambda: array("I"))
+    damaged: list[tuple[int, int]] = field(default_factory=list)  # (offset, bytes) skipped mid-file
     end: int = 0  # byte offset just past the last valid record
+    # (size, mtime) of the file when last scanned: a reader's refresh does not rescan an unchanged torn tail
+    stamp: tuple[int, int] = (0, 0)
 
 
-def _scan_file(f: Any, start: int = 0, scan: _Scan | None = None) -> _Scan:
-    """Read records from `start` until EOF or the first torn/corrupt one; extends `scan` in place."""
+class Damage(NamedTuple):
+    """Bytes a reader skipped: `length` bytes at `offset` of `file` (a file name within the session)."""
+
+    file: str
+    offset: int
+    length: int
+
+
+_RESYNC_CHUNK = 1 << 20
+
+
+def _scan_file(f: Any, start: int = 0, scan: _Scan | None = None, size: int | None = None) -> _Scan:
+    """Read records from `start` to `size` (default: the file's size now); extends `scan` in place.
+
+    A record whose magic, lengths or CRC do not check out starts a resync: the next valid record after it is
+    searched for byte by byte (`_resync`). If there is one, the bytes up to it are recorded in `scan.damaged`
+    and reading goes on from it; if there is none, the rest is a torn tail and `scan.end` stays at the end of
+    the last valid record. Nothing past `size` is read, so a reader racing a writer sees a record still being
+    written as a torn tail (data below a size the writer has reached is there), never as damage.
+    """
     scan = scan or _Scan()
+    if size is None:
+        size = os.fstat(f.fileno()).st_size
     f.seek(start)
     pos = start
     psize = RECORD_PREFIX.size
-    while True:
+    while pos + psize <= size:
         prefix = f.read(psize)
-        if len(prefix) < psize:
-            break
         magic, hl, jl, crc = RECORD_PREFIX.unpack(prefix)
-        if magic != RECORD_MAGIC or hl > MAX_HEADER_BYTES or jl > MAX_JPEG_BYTES:
-            break
-        body = f.read(hl + jl)
-        if len(body) < hl + jl or zlib.crc32(body, zlib.crc32(prefix[4:12])) != crc:
-            break
-        scan.offsets.append(pos)
-        scan.header_lens.append(hl)
-        scan.jpeg_lens.append(jl)
-        pos += psize + hl + jl
+        n = hl + jl
+        if (
+            magic == RECORD_MAGIC
+            and hl <= MAX_HEADER_BYTES
+            and jl <= MAX_JPEG_BYTES
+            and pos + psize + n <= size
+        ):
+            body = f.read(n)
+            if len(body) == n and zlib.crc32(body, zlib.crc32(prefix[4:12])) == crc:
+                scan.offsets.append(pos)
+                scan.header_lens.append(hl)
+                scan.jpeg_lens.append(jl)
+                pos += psize + n
+                continue
+        # The normal case (no damage) never gets here but at a torn tail, once per file.
+        found = _resync(f, pos + 1, size)
+        if found is None:
+            break  # a torn tail: no valid record after it
+        scan.damaged.append((pos, found - pos))
+        pos = found
+        f.seek(pos)
     scan.end = pos
     return scan
 
 
-def _read_events_file(path: Path, start: int = 0) -> tuple[list[StoredEvent], int, int]:
-    """Events of `path` from byte `start`: (events, end of the valid part, file size); [] if no file."""
+def _resync(f: Any, start: int, size: int) -> int | None:
+    """Offset of the first valid record that starts at or after `start` and ends by `size`, else None.
+
+    A candidate is any RECORD_MAGIC; it is taken only if its lengths are within the limits, it fits before
+    `size`, its header looks like a JSON object and its CRC-32 over lengths + header + payload checks out.
+    Random bytes (a JPEG payload, a zero-filled or garbled region) pass all of that with a chance of about
+    2**-32 per magic found, itself about 2**-32 per byte: astronomically unlikely. A record copied whole into
+    another record's payload (a car controls its JPEG bytes) would pass, but only ever matters when the
+    record around it is damaged, and then yields a record the car could have sent as a frame anyway.
+    """
+    psize = RECORD_PREFIX.size
+    pos = start
+    while pos + psize <= size:
+        f.seek(pos)
+        chunk = f.read(min(_RESYNC_CHUNK, size - pos))
+        i = chunk.find(RECORD_MAGIC)
+        while i >= 0:
+            if _valid_at(f, pos + i, size):
+                return pos + i
+            i = chunk.find(RECORD_MAGIC, i + 1)
+        pos += len(chunk) - (len(RECORD_MAGIC) - 1)  # overlap: a magic across the chunk boundary is found
+    return None
+
+
+def _valid_at(f: Any, pos: int, size: int) -> bool:
+    """A whole, CRC-valid record with a plausible header starts at `pos` (the resync's test)."""
+    psize = RECORD_PREFIX.size
+    f.seek(pos)
+    prefix = f.read(psize)
+    if len(prefix) < psize:
+        return False
+    magic, hl, jl, crc = RECORD_PREFIX.unpack(prefix)
+    if magic != RECORD_MAGIC or not 2 <= hl <= MAX_HEADER_BYTES or jl > MAX_JPEG_BYTES:
+        return False
+    if pos + psize + hl + jl > size:
+        return False
+    body = f.read(hl + jl)
+    return len(body) == hl + jl and body[:1] == b"{" and zlib.crc32(body, zlib.crc32(prefix[4:12])) == crc
+
+
+@dataclass
+class _EventsRead:
+    """What one read of events.dlrec found from some byte on."""
+
+    events: list[StoredEvent] = field(default_factory=list)
+    end: int = 0  # just past the last valid record
+    size: int = 0  # the file's size when read
+    damaged: list[tuple[int, int]] = field(default_factory=list)  # (offset, bytes) skipped mid-file
+    invalid: list[tuple[int, str]] = field(default_factory=list)  # (offset, why): CRC-valid, not an event
+
+
+def _frame_key(raw: bytes) -> tuple[str, int] | None:
+    """(segment, seq) of a stored frame header, or None if the bytes are not one."""
+    try:
+        h = json.loads(raw)
+    except ValueError:
+        return None
+    if not isinstance(h, dict):
+        return None
+    segment, seq = h.get("segment"), h.get("seq")
+    if not isinstance(segment, str) or not isinstance(seq, int) or isinstance(seq, bool):
+        return None
+    return segment, seq
+
+
+def _read_events_file(path: Path, start: int = 0, *, strict: bool = True) -> _EventsRead:
+    """Events of `path` from byte `start` (none if there is no file). A CRC-valid record that is not a
+    StoredEvent raises RecordingError when `strict`, else it is listed in `invalid` and left out."""
     if not path.exists():
-        return [], start, start
+        return _EventsRead(end=start, size=start)
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
-        scan = _scan_file(f, start)
-        events = []
+        scan = _scan_file(f, start, size=size)
+        out = _EventsRead(end=scan.end, size=size, damaged=scan.damaged)
         for off, hl in zip(scan.offsets, scan.header_lens, strict=True):
             f.seek(off + RECORD_PREFIX.size)
             raw = f.read(hl)
             try:
-                events.append(StoredEvent.model_validate_json(raw))
+                out.events.append(StoredEvent.model_validate_json(raw))
             except ValidationError as exc:  # CRC-valid but not an event: written by something else
-                raise RecordingError(f"{path}: record at byte {off} is not an event: {exc}") from exc
-    return events, scan.end, size
+                if strict:
+                    raise RecordingError(f"{path}: record at byte {off} is not an event: {exc}") from exc
+                out.invalid.append((off, _first_error(exc)))
+    return out
+
+
+def _first_error(exc: ValidationError) -> str:
+    """A one-line reason from a pydantic error (its first problem)."""
+    errors = exc.errors()
+    if not errors:
+        return str(exc).splitlines()[0]
+    e = errors[0]
+    where = ".".join(str(x) for x in e.get("loc", ())) or "record"
+    return f"{where}: {e.get('msg', 'invalid')}"
 
 
 def read_v1_deleted(path: str | os.PathLike[str]) -> frozenset[int]:
@@ -340,25 +459,27 @@ def read_v1_deleted(path: str | os.PathLike[str]) -> frozenset[int]:
     return frozenset(marks)
 
 
-def apply_marks(deleted: set[int], events: Iterable[Event]) -> bool:
-    """Replay delete/restore events, in order, onto `deleted` (in place); True if any was a mark."""
+def apply_marks(deleted: set[int], events: Iterable[Event], n_frames: int) -> bool:
+    """Replay delete/restore events, in order, onto `deleted` (in place), clipped to the session's
+    n_frames (a stored range is never expanded beyond the frames that exist); True if any was a mark."""
     changed = False
     for ev in events:
         if ev.kind not in (EventKind.DELETE, EventKind.RESTORE) or not ev.ranges:
             continue
         changed = True
         for a, b in ev.ranges:
+            span = range(max(a, 0), min(b, n_frames))
             if ev.kind == EventKind.DELETE:
-                deleted.update(range(a, b))
+                deleted.update(span)
             else:
-                deleted.difference_update(range(a, b))
+                deleted.difference_update(span)
     return changed
 
 
 def replay_deleted(events: Iterable[Event], n_frames: int, initial: Iterable[int] = ()) -> frozenset[int]:
     """The deleted frames (< n_frames) after replaying delete/restore events in order over `initial`."""
     deleted = set(initial)
-    apply_marks(deleted, events)
+    apply_marks(deleted, events, n_frames)
     return frozenset(i for i in deleted if 0 <= i < n_frames)
 
 
@@ -432,6 +553,12 @@ def _stored_event(ev: Event, wall_time: float, segment: str | None) -> dict[str,
     out["wall_time"] = wall_time
     if segment is not None:
         out["segment"] = segment
+    try:  # what a reader will parse it as: an event built with model_copy(update=...) was never checked
+        StoredEvent.model_validate(out)
+    except ValidationError as exc:
+        raise InvalidRecordError(
+            f"event cannot be stored: {exc.errors(include_url=False)[0]['msg']}"
+        ) from None
     return out
 
 
@@ -501,7 +628,13 @@ class SessionWriter:
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], *, file_bytes: int = DEFAULT_FILE_BYTES) -> SessionWriter:
-        """Resume appending to an existing session, truncating torn tails left by a crash.
+        """Resume appending to an existing session after its last valid record.
+
+        Only a torn tail is cut: the bytes after the last valid record of the last data file and of
+        events.dlrec (what a crash mid-write leaves; never acknowledged). A damaged region with valid
+        records after it stays where it is, and so do those records: readers resync past it. The tail of an
+        earlier data file is left as it is too: a file rolls over only after a durable write, so what follows
+        its last valid record there is damage, not a crash's, and `drivelab repair` can still look at it.
 
         An older session is upgraded in place: its session.json says FORMAT_VERSION from now on (older
         frame records read as they are; a format-1 deleted.json stays the initial set of marks)."""
@@ -510,19 +643,23 @@ class SessionWriter:
         files = _data_files(p)
         count = 0
         last_seq: dict[str, int] = {}
-        for fp in files:
+        for k, fp in enumerate(files):
             with open(fp, "rb") as f:
-                scan = _scan_file(f)
+                size = os.fstat(f.fileno()).st_size
+                scan = _scan_file(f, size=size)
                 for off, hl in zip(scan.offsets, scan.header_lens, strict=True):
                     f.seek(off + RECORD_PREFIX.size)
-                    h = json.loads(f.read(hl))
-                    last_seq[h["segment"]] = h["seq"]
+                    key = _frame_key(f.read(hl))
+                    if key is not None:  # else CRC-valid but not a frame: record() reports it
+                        last_seq[key[0]] = key[1]
             count += len(scan.offsets)
-            if fp.stat().st_size > scan.end:
+            if k == len(files) - 1 and size > scan.end:
                 os.truncate(fp, scan.end)
-        events, end, size = _read_events_file(p / EVENTS_FILE)
-        if size > end:
-            os.truncate(p / EVENTS_FILE, end)
+        with _events_lock(p / EVENTS_FILE):  # append_events may be adding a mark meanwhile (a resume races
+            read = _read_events_file(p / EVENTS_FILE)  # a REST mark): read and cut the tail as one step
+            events = read.events
+            if read.size > read.end:
+                os.truncate(p / EVENTS_FILE, read.end)
         file_no = int(files[-1].name[7:12]) if files else 0
         write_meta(p, meta)  # format_version: FORMAT_VERSION
         writer = cls(p, meta, file_no, count, file_bytes=file_bytes)
@@ -568,9 +705,9 @@ class SessionWriter:
         if (
             isinstance(wall_time, bool)
             or not isinstance(wall_time, (int, float))
-            or not math.isfinite(wall_time)
+            or not -1e12 <= wall_time <= 1e12  # StoredFrame's range: never store what no reader accepts
         ):
-            raise InvalidRecordError(f"wall_time must be a finite number, got {wall_time!r}")
+            raise InvalidRecordError(f"wall_time must be a number within +-1e12 s, got {wall_time!r}")
         if not isinstance(jpeg, (bytes, bytearray, memoryview)):
             raise InvalidRecordError("jpeg must be bytes")
         jpeg = bytes(jpeg)
@@ -667,10 +804,15 @@ class SessionWriter:
 
 
 class SessionReader:
-    """Random access to a session's durable frames and its events; ignores (never raises on) a torn tail.
+    """Random access to a session's durable frames and its events; never raises on a torn or damaged file.
 
     A reader of a session that is still being written sees the records synced when it opened; refresh()
     picks up later ones. `deleted` is derived from the events (and a format-1 deleted.json).
+
+    A damaged record (a flipped bit, a garbled block) is skipped: the reader resyncs to the next valid
+    record and lists the bytes it skipped in `damaged`; a frame's index is its position among the valid
+    records, so the frames after a damaged one are numbered one lower than they were before the damage.
+    Torn tails (no valid record after them) are listed in `torn`.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -688,7 +830,14 @@ class SessionReader:
         self._offsets = array("q")
         self._hls = array("I")
         self._jls = array("I")
-        self.torn_bytes = 0  # bytes past the valid records (torn tails), summed over the data files
+        self._events_damaged: list[tuple[int, int]] = []
+        # Damaged regions skipped mid-file (valid records follow each): (file name, offset, bytes), data files
+        # in name order then events.dlrec. Their records are lost; the frames after them are numbered on.
+        self.damaged: list[Damage] = []
+        self.damaged_bytes = 0
+        # Torn tails (no valid record after them; what a crash mid-write leaves), one per file that has one.
+        self.torn: list[Damage] = []
+        self.torn_bytes = 0  # bytes past the valid records (torn tails), over the data and events files
         self.refresh()
 
     def refresh(self) -> int:
@@ -697,25 +846,37 @@ class SessionReader:
             self._files.append(fp)
             self._fds.append(os.open(fp, os.O_RDONLY))
             self._scans.append(_Scan())
-        torn = 0
+        damaged: list[Damage] = []
+        torn: list[Damage] = []
         for k, fp in enumerate(self._files):
             scan = self._scans[k]
-            size = os.fstat(self._fds[k]).st_size
-            if size > scan.end:
+            st = os.fstat(self._fds[k])
+            size, stamp = st.st_size, (st.st_size, st.st_mtime_ns)
+            if size > scan.end and stamp != scan.stamp:  # new bytes (an unchanged torn tail is not rescanned)
                 before = len(scan.offsets)
                 with open(fp, "rb") as f:
-                    _scan_file(f, scan.end, scan)
+                    _scan_file(f, scan.end, scan, size)
+                scan.stamp = stamp
                 new = len(scan.offsets) - before
                 self._file_of.extend([k] * new)
                 self._offsets.extend(scan.offsets[before:])
                 self._hls.extend(scan.header_lens[before:])
                 self._jls.extend(scan.jpeg_lens[before:])
-            torn += size - scan.end
-        events, self._events_end, size = _read_events_file(self.path / EVENTS_FILE, self._events_end)
+            damaged.extend(Damage(fp.name, off, n) for off, n in scan.damaged)
+            if size > scan.end:
+                torn.append(Damage(fp.name, scan.end, size - scan.end))
+        read = _read_events_file(self.path / EVENTS_FILE, self._events_end)
+        events, self._events_end = read.events, read.end
         self._events.extend(events)
-        self.torn_bytes = torn + size - self._events_end
+        self._events_damaged.extend(read.damaged)
+        damaged.extend(Damage(EVENTS_FILE, off, n) for off, n in self._events_damaged)
+        if read.size > read.end:
+            torn.append(Damage(EVENTS_FILE, read.end, read.size - read.end))
+        self.damaged, self.torn = damaged, torn
+        self.damaged_bytes = sum(d.length for d in damaged)
+        self.torn_bytes = sum(d.length for d in torn)
         n = len(self._offsets)
-        if apply_marks(self._marked, events) or n != self._marked_for:  # only new events are replayed
+        if apply_marks(self._marked, events, n) or n != self._marked_for:  # only new events are replayed
             self.deleted = frozenset(i for i in self._marked if 0 <= i < n)
             self._marked_for = n
         return n
@@ -737,7 +898,14 @@ class SessionReader:
     def _read(self, j: int, header: bool, jpeg: bool) -> tuple[dict[str, Any], bytes]:
         fd, off, hl, jl = self._fds[self._file_of[j]], self._offsets[j], self._hls[j], self._jls[j]
         start = off + RECORD_PREFIX.size
-        h = json.loads(os.pread(fd, hl, start)) if header else {}
+        h: Any = {}
+        if header:
+            try:
+                h = json.loads(os.pread(fd, hl, start))
+            except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+                raise RecordingError(f"{self.path}: frame {j}: header is not JSON ({exc})") from None
+            if not isinstance(h, dict):
+                raise RecordingError(f"{self.path}: frame {j}: header is not a JSON object")
         data = os.pread(fd, jl, start + hl) if jpeg else b""
         return h, data
 
@@ -769,6 +937,14 @@ class SessionReader:
         """Columns of all frames (no JPEG), one per StoredFrame field: floats (NaN = unknown), ints, objects,
         pose as pose_x / pose_y / pose_yaw; plus index and deleted."""
         headers = [self._read(j, True, False)[0] for j in range(len(self._offsets))]
+        try:
+            return self._columns(headers)
+        except (KeyError, TypeError, ValueError):  # a header that does not fit the schema: say which
+            for j in range(len(headers)):
+                self.record(j, with_jpeg=False)  # raises RecordingError naming the first bad frame
+            raise RecordingError(f"{self.path}: telemetry does not fit the frame schema") from None
+
+    def _columns(self, headers: list[dict[str, Any]]) -> dict[str, np.ndarray]:
         n = len(headers)
         cols: dict[str, np.ndarray] = {
             "index": np.arange(n, dtype=np.int64),
@@ -800,3 +976,333 @@ class SessionReader:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+# ---- health check and repair ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a session, as check_session() finds it.
+
+    kind: "damaged" (bytes skipped mid-file, valid records after them), "torn" (a tail with no valid record
+    after it), "invalid" (a CRC-valid record that is not a valid frame or event, or a frame whose seq is not
+    after its segment's last), "meta" (session.json missing or unreadable), "deleted" (an unreadable
+    format-1 deleted.json). `file` is a file name within the session; `offset` and `length` are bytes (None
+    where they do not apply); `records` is how many records a region held as far as can be told (the record
+    magics in it, plus one when the region does not start with one), None where it does not apply.
+    """
+
+    kind: str
+    file: str
+    offset: int | None
+    length: int | None
+    detail: str
+    records: int | None = None
+
+    @property
+    def lost(self) -> bool:
+        """Records are missing because of it (everything but an unreadable session.json or deleted.json)."""
+        return self.kind in ("damaged", "torn", "invalid")
+
+
+@dataclass
+class SessionHealth:
+    """What check_session() found: the frames and events that read, and every problem, in file order."""
+
+    path: Path
+    meta: SessionMeta | None  # None: session.json missing or unreadable (see problems)
+    frames: int = 0  # frame records that read: CRC-valid, a StoredFrame, seq after its segment's last
+    events: int = 0  # event records that read: CRC-valid and a StoredEvent
+    records: int = 0  # CRC-valid frame records (what SessionReader numbers 0..records-1)
+    problems: list[Problem] = field(default_factory=list)
+
+    @property
+    def healthy(self) -> bool:
+        return not self.problems
+
+    @property
+    def lost_bytes(self) -> int:
+        """Bytes of damaged regions and torn tails (what no reader reads)."""
+        return sum(p.length or 0 for p in self.problems if p.kind in ("damaged", "torn"))
+
+
+@dataclass
+class RepairReport:
+    """What repair_session() wrote, and the source's health (which says what was lost)."""
+
+    source: Path
+    out: Path
+    frames: int  # frames written to `out`
+    events: int  # events written to `out` (marks remapped where frames were left out)
+    health: SessionHealth
+    dropped_events: int = 0  # events not written: resends of a car's event, or marks of frames left out only
+
+
+def _newer_format(p: Path) -> bool:
+    """session.json parses and names a format newer than this code reads."""
+    try:
+        data = json.loads((p / META_FILE).read_bytes())
+    except (OSError, ValueError):
+        return False
+    version = data.get("format_version") if isinstance(data, dict) else None
+    return isinstance(version, int) and not isinstance(version, bool) and version > FORMAT_VERSION
+
+
+def _meta_or_problem(p: Path) -> tuple[SessionMeta | None, Problem | None]:
+    """session.json as SessionMeta, or the problem with it. A newer format raises: it is not damage."""
+    try:
+        return read_meta(p), None
+    except SessionNotFoundError:
+        return None, Problem("meta", META_FILE, None, None, "missing")
+    except RecordingError as exc:
+        if _newer_format(p):
+            raise
+        return None, Problem("meta", META_FILE, None, None, f"unreadable: {exc}")
+
+
+def _records_in(f: Any, offset: int, length: int, *, damaged: bool) -> int:
+    """How many records a skipped region held, as far as can be told: the record magics in it, plus, for a
+    damaged region (which starts where a record failed), one when it does not start with a magic (the
+    failed record's own magic was hit)."""
+    f.seek(offset)
+    first = f.read(min(len(RECORD_MAGIC), length))
+    hits, pos, end, carry = 0, offset, offset + length, b""
+    while pos < end:
+        f.seek(pos)
+        data = f.read(min(_RESYNC_CHUNK, end - pos))
+        if not data:
+            break
+        chunk = carry + data  # the magic has no self-overlap: carrying 3 bytes never counts one twice
+        hits += chunk.count(RECORD_MAGIC)
+        carry = chunk[-(len(RECORD_MAGIC) - 1) :]
+        pos += len(data)
+    return hits + (1 if damaged and first != RECORD_MAGIC else 0)
+
+
+_TORN = "no valid record after it: what a crash mid-write leaves (then never acknowledged); a resume cuts it"
+_TORN_EARLIER = "no valid record after it in this file: damage (a file rolls over only after a durable write)"
+
+
+def _frames_of(
+    p: Path, problems: list[Problem], *, with_jpeg: bool
+) -> Iterator[tuple[int, StoredFrame | None, bytes]]:
+    """Every CRC-valid frame record of the session's data files, as (reader index, frame, jpeg or b""), in
+    the order SessionReader numbers them; frame is None for a record that is not a valid frame. Damage, torn
+    tails and records that are not frames are added to `problems`."""
+    psize = RECORD_PREFIX.size
+    index = 0
+    last_seq: dict[str, int] = {}
+    prev: StoredFrame | None = None
+    files = _data_files(p)
+    for k, fp in enumerate(files):
+        with open(fp, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            scan = _scan_file(f, size=size)
+            pending = list(reversed(scan.damaged))
+            waiting: list[tuple[int, int, int, StoredFrame | None]] = []  # damage before the next frame
+            for off, hl, jl in zip(scan.offsets, scan.header_lens, scan.jpeg_lens, strict=True):
+                while pending and pending[-1][0] < off:
+                    d_off, d_len = pending.pop()
+                    waiting.append((d_off, d_len, _records_in(f, d_off, d_len, damaged=True), prev))
+                f.seek(off + psize)
+                raw = f.read(hl)
+                frame: StoredFrame | None = None
+                why = ""
+                try:
+                    frame = StoredFrame.model_validate_json(raw)
+                except ValidationError as exc:
+                    why = f"CRC-valid but not a frame: {_first_error(exc)}"
+                last = last_seq.get(frame.segment) if frame is not None else None
+                if frame is not None and last is not None and frame.seq <= last:
+                    why = f"seq {frame.seq} not after {last} in segment {frame.segment!r}"
+                    frame = None
+                if why:
+                    problems.append(
+                        Problem("invalid", fp.name, off, psize + hl + jl, f"{why} (reader index {index})", 1)
+                    )
+                if frame is not None:
+                    for w in waiting:
+                        problems.append(_damage(fp.name, *w, frame))
+                    waiting = []
+                    last_seq[frame.segment] = frame.seq
+                    prev = frame
+                    yield index, frame, (f.read(jl) if with_jpeg else b"")
+                else:
+                    yield index, None, b""
+                index += 1
+            problems.extend(_damage(fp.name, *w, None) for w in waiting)
+            if size > scan.end:
+                n = _records_in(f, scan.end, size - scan.end, damaged=False)
+                why = _TORN if k == len(files) - 1 else _TORN_EARLIER
+                problems.append(Problem("torn", fp.name, scan.end, size - scan.end, why, n))
+
+
+def _damage(
+    name: str, offset: int, length: int, records: int, before: StoredFrame | None, after: StoredFrame | None
+) -> Problem:
+    where = ""
+    if before is not None and after is not None and before.segment == after.segment:
+        where = f"; between seq {before.seq} and {after.seq} of segment {before.segment!r}"
+    elif after is not None:
+        where = f"; before seq {after.seq} of segment {after.segment!r}"
+    return Problem("damaged", name, offset, length, f"skipped, valid records follow{where}", records)
+
+
+def _events_of(p: Path, problems: list[Problem]) -> list[StoredEvent]:
+    """Every event of events.dlrec that reads; what does not read is added to `problems`."""
+    target = p / EVENTS_FILE
+    read = _read_events_file(target, strict=False)
+    if not target.exists():
+        return []
+    with open(target, "rb") as f:
+        for off, n in read.damaged:
+            lost = _records_in(f, off, n, damaged=True)
+            problems.append(Problem("damaged", EVENTS_FILE, off, n, "skipped, valid records follow", lost))
+        if read.size > read.end:
+            n = read.size - read.end
+            lost = _records_in(f, read.end, n, damaged=False)
+            problems.append(Problem("torn", EVENTS_FILE, read.end, n, _TORN, lost))
+    for off, why in read.invalid:
+        problems.append(Problem("invalid", EVENTS_FILE, off, None, f"CRC-valid but not an event: {why}", 1))
+    return read.events
+
+
+def _sorted_problems(p: Path, problems: list[Problem]) -> list[Problem]:
+    """In file order: session.json, deleted.json, the data files in name order, events.dlrec; by offset."""
+    order = {META_FILE: 0, DELETED_FILE: 1, **{fp.name: 2 + k for k, fp in enumerate(_data_files(p))}}
+    return sorted(problems, key=lambda q: (order.get(q.file, len(order) + 2), q.offset or 0))
+
+
+def check_session(path: str | os.PathLike[str]) -> SessionHealth:
+    """Read every record of a session and report its health; never modifies it.
+
+    Raises SessionNotFoundError when the folder holds nothing of a session (no session.json, data file or
+    events.dlrec), RecordingError when session.json names a newer format (not damage: this code cannot judge
+    it). Everything else wrong is a Problem of the result."""
+    p = Path(path)
+    meta, meta_problem = _meta_or_problem(p)
+    if meta is None and not _data_files(p) and not (p / EVENTS_FILE).exists():
+        raise SessionNotFoundError(f"no session at {p} (no {META_FILE}, data files or {EVENTS_FILE})")
+    problems = [meta_problem] if meta_problem else []
+    try:
+        read_v1_deleted(p)
+    except RecordingError as exc:
+        problems.append(Problem("deleted", DELETED_FILE, None, None, str(exc)))
+    health = SessionHealth(p, meta)
+    for _, frame, _ in _frames_of(p, problems, with_jpeg=False):
+        health.records += 1
+        health.frames += frame is not None
+    health.events = len(_events_of(p, problems))
+    health.problems = _sorted_problems(p, problems)
+    return health
+
+
+_REPAIR_SYNC_BYTES = 32 * 1024 * 1024  # repair syncs its writer every this many JPEG bytes (bounded memory)
+
+
+def repair_session(
+    path: str | os.PathLike[str], out: str | os.PathLike[str], *, file_bytes: int = DEFAULT_FILE_BYTES
+) -> RepairReport:
+    """Write a new, clean session at `out` with every frame and event of `path` that reads (`path` is
+    only read).
+
+    Frames are written through SessionWriter in the order the reader numbers them (JPEGs byte for byte),
+    then the events in stored order. Where CRC-valid records that are not frames were left out, the ranges
+    of delete / restore events are remapped to the new numbering so every mark stays on its frame; a
+    format-1 deleted.json becomes a first `delete` event. An unreadable session.json is replaced by
+    a stand-in (session_id: the folder's name, car_id and source "unknown", created_at: the first frame's
+    wall_time) and says so in notes["repaired"]. The session appears at `out` only when complete (it is
+    written into a temporary sibling folder, then renamed). Raises RecordingError when `out` exists and is
+    not an empty folder, is `path` or lies inside it, or when `path` names a newer format."""
+    src, dst = Path(path), Path(out)
+    if not src.is_dir():
+        raise SessionNotFoundError(f"no session at {src}")
+    rsrc, rdst = src.resolve(), dst.resolve()
+    if rdst == rsrc or rsrc in rdst.parents:
+        raise RecordingError(f"{dst} is (inside) the session being repaired; write the repair elsewhere")
+    if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
+        raise RecordingError(f"{dst} exists and is not an empty folder")
+    meta, meta_problem = _meta_or_problem(src)
+    if meta is None and not _data_files(src) and not (src / EVENTS_FILE).exists():
+        raise SessionNotFoundError(f"no session at {src} (no {META_FILE}, data files or {EVENTS_FILE})")
+    problems = [meta_problem] if meta_problem else []
+    try:
+        initial = read_v1_deleted(src)
+    except RecordingError as exc:
+        problems.append(
+            Problem("deleted", DELETED_FILE, None, None, f"{exc}; its marks are not carried over")
+        )
+        initial = frozenset()
+    health = SessionHealth(src, meta)
+    stand_in = meta or SessionMeta(session_id=src.name, car_id="unknown", created_at=0.0, source="unknown")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.repair-", dir=dst.parent))
+    try:
+        writer = SessionWriter.create(tmp, stand_in, file_bytes=file_bytes)
+        new_index: dict[int, int] = {}
+        pending_bytes = 0
+        first_wall: float | None = None
+        for index, frame, jpeg in _frames_of(src, problems, with_jpeg=True):
+            health.records += 1
+            if frame is None:
+                continue
+            new_index[index] = writer.append(frame, jpeg, segment=frame.segment, wall_time=frame.wall_time)
+            health.frames += 1
+            first_wall = frame.wall_time if first_wall is None else first_wall
+            pending_bytes += len(jpeg)
+            if pending_bytes >= _REPAIR_SYNC_BYTES:
+                writer.sync()
+                pending_bytes = 0
+        identity = len(new_index) == health.records
+
+        def remap(ranges: Iterable[tuple[int, int]]) -> list[Range]:
+            if identity:
+                return list(ranges)
+            n = health.records  # ranges are clipped to the frames present, as replay_deleted does
+            return to_ranges(new_index[i] for a, b in ranges for i in range(a, min(b, n)) if i in new_index)
+
+        events = _events_of(src, problems)
+        health.events = len(events)
+        written = dropped = 0
+        if initial:
+            kept = [new_index[i] for i in sorted(initial) if i in new_index]
+            for ev in mark_events(EventKind.DELETE, kept, health.frames, detail="format-1 deleted.json"):
+                writer.append_event(ev, wall_time=stand_in.created_at)
+                written += 1
+        for ev in events:
+            parts: list[Event] = [ev]
+            if ev.kind in (EventKind.DELETE, EventKind.RESTORE) and ev.ranges and not identity:
+                parts = [ev.model_copy(update={"ranges": c}) for c in chunk_ranges(remap(ev.ranges))]
+            if not parts:
+                dropped += 1  # a mark of frames that were all left out
+            for part in parts:
+                if writer.append_event(part, wall_time=ev.wall_time, segment=ev.segment):
+                    written += 1
+                else:
+                    dropped += 1  # a resend of a car's event (its eseq not after the last stored)
+        health.problems = _sorted_problems(src, problems)
+        report = RepairReport(src, dst, health.frames, written, health, dropped)
+        writer.close()
+        notes = {
+            **stand_in.notes,
+            "repaired": {
+                "from": str(rsrc),
+                "at": time.time(),
+                "frames": health.frames,
+                "events": written,
+                "lost_bytes": health.lost_bytes,
+                "problems": len(health.problems),
+                **({"meta_lost": True} if meta is None else {}),
+            },
+        }
+        created = stand_in.created_at if meta is not None else (first_wall or 0.0)
+        write_meta(tmp, replace(stand_in, notes=notes, created_at=created))
+        if dst.exists():
+            dst.rmdir()  # empty (checked above)
+        os.rename(tmp, dst)
+        _fsync_dir(dst.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
