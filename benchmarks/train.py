@@ -2,7 +2,11 @@
 
 Optimised: frames decoded once into a uint8 cache, bf16 autocast + channels-last where the CPU supports it
 (trainer.training.train). Naive: the same network and optimiser in fp32, contiguous NCHW, every JPEG
-decoded again in every epoch. Both run here, in this process, on the same synthetic camera-like frames.
+decoded again in every epoch. Both run here, in this process, on the same synthetic camera-like frames,
+interleaved (optimised, naive, optimised, naive, ... after one untimed warm-up of each), so a change in
+machine load moves both sides of a pair alike; `speedup_vs_naive` is the median of the per-pair ratios.
+`bf16_native` says whether this CPU multiplies bf16 natively (AVX512-BF16 or AMX-BF16 in /proc/cpuinfo):
+where it does, most of the speed-up is bf16 autocast.
 Inference: one frame per call on one core, ONNX Runtime against torch eager. Ends with one JSON line.
 """
 
@@ -19,11 +23,33 @@ import cv2
 import numpy as np
 import torch
 
-from trainer.datasets import DatasetConfig, build_dataset, decode_jpeg
+from trainer.datasets import DatasetConfig, FrameDataset, build_dataset, decode_jpeg
 from trainer.export import export_onnx, onnx_session
 from trainer.models import DonkeyLinear
 from trainer.sources import MemoryRecord, from_records
-from trainer.training import TrainConfig, train
+from trainer.training import TrainConfig, bf16_supported, train
+
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of native bf16 arithmetic (x86)
+
+
+def cpu_bf16_flags() -> list[str] | None:
+    """The native-bf16 flags this CPU lists in /proc/cpuinfo ([] if none), or None where it is unreadable."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return None
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith(("flags", "Features")):
+            flags.update(line.partition(":")[2].split())
+    return sorted(f for f in BF16_FLAGS if f in flags)
+
+
+def bf16_native() -> bool:
+    """Native bf16 on this CPU: oneDNN bf16 support and (where /proc/cpuinfo says) an AVX512-BF16/AMX unit."""
+    mkldnn = bf16_supported(torch.device("cpu"))
+    flags = cpu_bf16_flags()
+    return mkldnn and (flags is None or bool(flags))
 
 
 def synthetic_frames(n: int, seed: int = 0) -> list[bytes]:
@@ -41,10 +67,8 @@ def synthetic_frames(n: int, seed: int = 0) -> list[bytes]:
     return out
 
 
-def optimised_rate(jpegs: list[bytes], labels: np.ndarray, epochs: int) -> tuple[float, str]:
-    records = [MemoryRecord("s", i, i / 20, float(labels[i]), 0.3, False, j) for i, j in enumerate(jpegs)]
-    ds = build_dataset([from_records("bench", records)], DatasetConfig())
-    idx = np.arange(len(ds))
+def optimised_rate(ds: FrameDataset, epochs: int, count: int | None = None) -> tuple[float, str]:
+    idx = np.arange(len(ds) if count is None else count)
     torch.manual_seed(0)
     cfg = TrainConfig(max_epochs=epochs, patience=epochs + 1)
     result = train(DonkeyLinear(), ds, idx, idx[:128], cfg, progress=False)
@@ -108,27 +132,44 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small run, under a minute")
     args = ap.parse_args()
-    n, epochs, runs = (384, 2, 200) if args.quick else (1536, 3, 1000)
+    n, epochs, pairs, runs = (256, 1, 3, 200) if args.quick else (1024, 1, 5, 1000)
     jpegs = synthetic_frames(n)
     labels = np.sin(np.arange(n) / 15.0) * 0.5
-    fast, precision = optimised_rate(jpegs, labels, epochs)
-    naive = naive_rate(jpegs, labels, epochs)
+    records = [MemoryRecord("s", i, i / 20, float(labels[i]), 0.3, False, j) for i, j in enumerate(jpegs)]
+    ds = build_dataset([from_records("bench", records)], DatasetConfig())  # the cache, decoded once
+    optimised_rate(ds, 1, count=128)  # one untimed step of each loop: oneDNN primitives, allocator
+    naive_rate(jpegs[:128], labels[:128], 1)
+    fast_rates, naive_rates, ratios = [], [], []
+    precision = "fp32"
+    for _ in range(pairs):  # ABAB...: each ratio compares two runs a few seconds apart
+        rate, precision = optimised_rate(ds, epochs)
+        fast_rates.append(rate)
+        naive_rates.append(naive_rate(jpegs, labels, epochs))
+        ratios.append(fast_rates[-1] / naive_rates[-1])
+    fast, naive, speedup = (statistics.median(v) for v in (fast_rates, naive_rates, ratios))
     onnx_ms, torch_ms = inference_ms(runs)
-    print(f"training, 120x160, batch 128, {n} frames, {epochs} epochs, {torch.get_num_threads()} threads")
+    native, flags = bf16_native(), cpu_bf16_flags()
     print(
-        f"  {'optimised (cache, ' + precision + ', channels-last)':<44} {fast:8.0f} samples/s (median epoch)"
+        f"training, 120x160, batch 128, {n} frames, {pairs} interleaved pairs of {epochs} epoch(s), "
+        f"{torch.get_num_threads()} threads; native bf16: {native} ({', '.join(flags or []) or 'no flags'})"
     )
+    print(f"  {'optimised (cache, ' + precision + ', channels-last)':<44} {fast:8.0f} samples/s (median run)")
     print(f"  {'naive fp32 (decode every epoch)':<44} {naive:8.0f} samples/s")
-    print(f"  {'speed-up':<44} {fast / naive:8.2f} x")
+    spread = f"({min(ratios):.2f}-{max(ratios):.2f})"
+    print(f"  {'speed-up (median of pair ratios)':<44} {speedup:8.2f} x  {spread}")
     print("inference, one frame, one core (median)")
     print(f"  {'ONNX Runtime':<44} {onnx_ms:8.3f} ms")
     print(f"  {'torch eager':<44} {torch_ms:8.3f} ms")
     figures = {
         "samples_per_s": round(fast, 1),
         "naive_samples_per_s": round(naive, 1),
-        "speedup_vs_naive": round(fast / naive, 2),
+        "speedup_vs_naive": round(speedup, 2),
         "onnx_ms_per_frame": round(onnx_ms, 3),
         "torch_ms_per_frame": round(torch_ms, 3),
+        "speedup_pairs": [round(r, 2) for r in ratios],
+        "precision": precision,
+        "bf16_native": native,
+        "bf16_cpu_flags": flags,
     }
     print(json.dumps(figures))
 

@@ -1,4 +1,4 @@
-"""`drivelab train | evaluate | ood | tub import | tub export`: standard library only at import time."""
+"""`drivelab train | evaluate | ood | tub import|export|check|repair`: standard library only at import."""
 
 from __future__ import annotations
 
@@ -81,18 +81,31 @@ def _train(args: argparse.Namespace) -> int:
             )
             run_dir = out / f"fold-{fold}" if len(folds) > 1 or args.fold == "all" else out
             card = train_run(spec, run_dir, progress=not args.no_progress, progress_jsonl=args.progress_jsonl)
-            cards.append({"run_dir": str(run_dir), "model_id": card["model_id"], "metrics": card["metrics"]})
+            cards.append(
+                {
+                    "run_dir": str(run_dir),
+                    "model_id": card["model_id"],
+                    "metrics": card["metrics"],
+                    "warnings": card["warnings"],
+                }
+            )
     except TrainerError as exc:
         return _fail(exc)
-    lines = [
-        f"{c['run_dir']}: "
-        + (
-            f"val MAE {c['metrics']['val_mae']:.4f} best epoch {c['metrics']['best_epoch']}"
-            if c["metrics"]["val_mae"] is not None
-            else f"no validation (split all), {c['metrics']['epochs_run']} epochs"
+    lines = []
+    for c in cards:
+        m = c["metrics"]
+        lines.append(
+            f"{c['run_dir']}: "
+            + (
+                f"val MAE {m['val_mae']:.4f} (training-mean predictor {m['val_mae_mean_baseline']:.4f}) "
+                f"best epoch {m['best_epoch']}"
+                if m["val_mae"] is not None
+                else f"no validation (split all), {m['epochs_run']} epochs"
+            )
         )
-        for c in cards
-    ]
+        lines += [f"  WARNING: {w}" for w in c["warnings"]]
+        for w in c["warnings"]:
+            print(f"warning: {c['run_dir']}: {w}", file=sys.stderr)
     _emit(args, {"runs": cards}, "\n".join(lines))
     return 0
 
@@ -168,6 +181,52 @@ def _tub_export(args: argparse.Namespace) -> int:
     except (TrainerError, RecordingError) as exc:
         return _fail(exc)
     _emit(args, {"tub_path": str(path)}, f"wrote Donkey tub v2 {path}")
+    return 0
+
+
+def _scan_text(scan: Any) -> list[str]:
+    lines = [
+        f"{scan.path}: {scan.catalog_lines} record lines in the catalogs"
+        + (f" (manifest says {scan.expected_records})" if scan.expected_records is not None else "")
+        + f", {len(scan.records)} salvageable ({len(scan.deleted)} of them deleted), {len(scan.lost)} losses"
+    ]
+    lines += [f"  {p}" for p in scan.problems]
+    return lines
+
+
+def _tub_check(args: argparse.Namespace) -> int:
+    from trainer.errors import TrainerError
+    from trainer.tub_repair import scan_tub
+
+    try:
+        scan = scan_tub(args.tub)
+    except TrainerError as exc:
+        return _fail(exc)
+    text = _scan_text(scan)
+    text.append(
+        "intact"
+        if scan.intact
+        else f"damaged: `drivelab tub repair {args.tub} --out NEW_TUB` writes the salvageable records"
+    )
+    _emit(args, scan.to_json(), "\n".join(text))
+    return 0 if scan.intact else 1
+
+
+def _tub_repair(args: argparse.Namespace) -> int:
+    from trainer.errors import TrainerError
+    from trainer.tub_repair import repair_tub
+
+    try:
+        report = repair_tub(args.tub, args.out)
+    except TrainerError as exc:
+        return _fail(exc)
+    text = _scan_text(report.scan)
+    text.append(
+        f"wrote {len(report.scan.records)} records to {report.out}; lost {len(report.scan.lost)} "
+        "(listed above with [lost])"
+        + ("; records renumbered, the original _index kept as drivelab/seq" if report.renumbered else "")
+    )
+    _emit(args, report.to_json(), "\n".join(text))
     return 0
 
 
@@ -250,16 +309,18 @@ def add_commands(sub: Any) -> None:
             "--novel-skip",
             type=int,
             default=1,
-            help="keep every n-th frame of the novel-speed data (2 = synthetic faster data from the same "
-            "recording: --data fast=SLOW_SESSION --novel-skip 2)",
+            help="keep every n-th frame of the novel-speed data (2 = synthetic faster data from a slow "
+            "recording the models never trained on: --data fast=HELD_OUT_SLOW_SESSION --novel-skip 2; "
+            "their own training recordings are refused)",
         )
         p.add_argument("--out", help="write Markdown/CSV/JSON tables and PNG plots here")
         p.add_argument("--json", action="store_true", help="print the tables as JSON")
         p.set_defaults(func=func)
     tub = sub.add_parser(
         "tub",
-        help="import or export Donkey Car tub v2 folders",
-        description="Convert between Donkey Car tub v2 folders and recorded sessions.",
+        help="import, export, check or repair Donkey Car tub v2 folders",
+        description="Convert between Donkey Car tub v2 folders and recorded sessions; check and salvage "
+        "damaged tubs.",
     )
     tsub = tub.add_subparsers(dest="tub_command", metavar="ACTION", required=True)
     imp = tsub.add_parser("import", help="import a tub as a new recorded session")
@@ -274,3 +335,18 @@ def add_commands(sub: Any) -> None:
     exp.add_argument("--max-len", type=int, default=1000, help="records per catalog (donkeycar default 1000)")
     exp.add_argument("--json", action="store_true", help="print the result as JSON")
     exp.set_defaults(func=_tub_export)
+    chk = tsub.add_parser(
+        "check",
+        help="report every problem of a tub (catalog lines, fields, deletion marks, JPEGs); exit 1 if any",
+    )
+    chk.add_argument("tub", help="tub folder")
+    chk.add_argument("--json", action="store_true", help="print the report as JSON")
+    chk.set_defaults(func=_tub_check)
+    rep = tsub.add_parser(
+        "repair",
+        help="write the salvageable records of a damaged tub as a new tub, and say what was lost",
+    )
+    rep.add_argument("tub", help="damaged tub folder (left untouched)")
+    rep.add_argument("--out", required=True, help="new tub folder to write")
+    rep.add_argument("--json", action="store_true", help="print the report as JSON")
+    rep.set_defaults(func=_tub_repair)

@@ -20,11 +20,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
 from trainer.errors import DatasetError
+from trainer.jpeg import decode_rgb
 from trainer.sources import RecordSet
 
 LABEL_SHIFTS_MS = (-100, -50, 0, 50, 100, 150, 200)  # the paper's label-shifted data sets
@@ -122,11 +122,11 @@ def build_index(sources: Sequence[RecordSet], config: DatasetConfig) -> SampleIn
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:
-    """JPEG bytes -> (H, W, 3) uint8 RGB; raises DatasetError on undecodable data."""
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    """JPEG bytes -> (H, W, 3) uint8 RGB; raises DatasetError on empty, garbage or cut-off data."""
+    img, problem = decode_rgb(data)
     if img is None:
-        raise DatasetError("a frame's JPEG cannot be decoded")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        raise DatasetError(f"its JPEG cannot be decoded: {problem}")
+    return img
 
 
 class FrameDataset:
@@ -202,7 +202,8 @@ def build_dataset(sources: Sequence[RecordSet], config: DatasetConfig, *, thread
         try:
             return decode_jpeg(sources[s].jpeg(int(rid - offsets[s])))
         except DatasetError as exc:
-            raise DatasetError(f"{sources[s].source_id} record {rid - offsets[s]}: {exc}") from exc
+            where = f" ({sources[s].path})" if sources[s].path else ""
+            raise DatasetError(f"{sources[s].source_id}{where} record {rid - offsets[s]}: {exc}") from exc
 
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         images = list(pool.map(load, needed.tolist()))

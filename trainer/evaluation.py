@@ -3,6 +3,11 @@
 A *group* is a folder of cross-validation runs (``fold-0`` .. ``fold-4``, as `drivelab train --folds all`
 writes them) or a single run folder. Each run's card names its training data, dataset settings, split
 and speed label, so the validation fold can be rebuilt; novel-speed data are given per speed label.
+
+Novel-speed data must be data the group's models never trained on: a recording listed in any of their
+cards (``training_data_ids``, or the same folder in ``data.sources``) is refused with `EvaluationError`.
+Scoring a recording the model was fitted to as "novel" measures memory, not generalisation, and
+``--novel-skip`` does not change that (every other frame of the training frames is still training frames).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from trainer.models import Conv3DNet
 from trainer.ood import ood_for_model
 from trainer.reports import Table, plot_distance_histograms
 from trainer.runs import RunSpec, load_run, open_sources, prepare_data
-from trainer.sources import open_source
+from trainer.sources import RecordSet, open_source
 
 ARCH_LABELS = {"linear": "single frame", "conv3d": "multi-frame"}
 
@@ -37,6 +42,8 @@ class Group:
     speed: str
     runs: list[Path]
     specs: list[RunSpec]
+    training_ids: frozenset[str] = frozenset()  # every card's training_data_ids
+    training_paths: frozenset[str] = frozenset()  # every card's data.sources[].path (resolved folders)
 
 
 def load_group(path: str | Path) -> Group:
@@ -45,13 +52,70 @@ def load_group(path: str | Path) -> Group:
     runs = [p] if (p / CARD_FILE).is_file() else sorted(d for d in p.iterdir() if (d / CARD_FILE).is_file())
     if not runs:
         raise EvaluationError(f"{p}: no run folders (card.json) found")
-    specs = [RunSpec.from_json(load_run(r)[0]["config"]) for r in runs]
+    cards = [load_run(r)[0] for r in runs]
+    specs = [RunSpec.from_json(c["config"]) for c in cards]
+    ids = frozenset(str(i) for c in cards for i in c["training_data_ids"])
+    paths = frozenset(
+        str(s["path"])
+        for c in cards
+        for s in c.get("data", {}).get("sources", [])
+        if isinstance(s, dict) and s.get("path")
+    )
     if any(s.split.kind == "all" for s in specs):
         raise EvaluationError(f"{p}: trained on all data (split all): no validation fold to evaluate")
     archs, speeds = {s.architecture for s in specs}, {s.speed for s in specs}
     if len(archs) != 1 or len(speeds) != 1 or None in speeds:
         raise EvaluationError(f"{p}: runs must share one architecture and a speed label (train with --speed)")
-    return Group(specs[0].name or p.name, archs.pop(), str(speeds.pop()), runs, specs)
+    return Group(specs[0].name or p.name, archs.pop(), str(speeds.pop()), runs, specs, ids, paths)
+
+
+def check_novel_sources(group: Group, sources: Sequence[RecordSet]) -> None:
+    """Raise EvaluationError when any source is one the group's models were trained on (see the module)."""
+    seen = [
+        rs
+        for rs in sources
+        if rs.source_id in group.training_ids or (rs.path is not None and rs.path in group.training_paths)
+    ]
+    if seen:
+        names = ", ".join(f"{rs.source_id} ({rs.path})" if rs.path else rs.source_id for rs in seen)
+        raise EvaluationError(
+            f"{group.name}: the novel-speed data {names} were used to train these models (training_data_ids "
+            "in their card.json), so they are not novel: their frames would score the models on what they "
+            "were fitted to, with or without --novel-skip. Give recordings the models never saw, e.g. "
+            "--data fast=ANOTHER_SLOW_SESSION --novel-skip 2 for synthetic faster data"
+        )
+
+
+def _novel_sources(group: Group, paths: Sequence[str]) -> list[RecordSet]:
+    """The opened novel-speed sources, checked against the group's training data (closed on refusal)."""
+    sources = [open_source(x, group.specs[0].label_field) for x in paths]
+    try:
+        check_novel_sources(group, sources)
+    except EvaluationError:
+        for rs in sources:
+            rs.close()
+        raise
+    return sources
+
+
+def _novel_dataset(group: Group, paths: Sequence[str], novel_skip: int) -> FrameDataset:
+    """Novel-speed data cut with the group's own dataset settings (every `novel_skip`-th frame more)."""
+    config = novel_config(group.specs[0].dataset, novel_skip)
+    sources = _novel_sources(group, paths)
+    try:
+        return build_dataset(sources, config)
+    finally:
+        for rs in sources:
+            rs.close()
+
+
+def _check_all_novel(groups: Sequence[Group], data_by_speed: Mapping[str, Sequence[str]]) -> None:
+    """Refuse before any model runs when some group would be scored on its own training data."""
+    for g in groups:
+        for speed, paths in data_by_speed.items():
+            if speed != g.speed:
+                for rs in _novel_sources(g, paths):
+                    rs.close()
 
 
 def novel_config(config: DatasetConfig, novel_skip: int) -> DatasetConfig:
@@ -59,15 +123,6 @@ def novel_config(config: DatasetConfig, novel_skip: int) -> DatasetConfig:
     if novel_skip < 1:
         raise EvaluationError(f"novel_skip must be >= 1, got {novel_skip}")
     return replace(config, skip=config.skip * novel_skip)
-
-
-def _dataset(paths: Sequence[str], config: DatasetConfig, label_field: str) -> FrameDataset:
-    sources = [open_source(x, label_field) for x in paths]  # type: ignore[arg-type]
-    try:
-        return build_dataset(sources, config)
-    finally:
-        for s in sources:
-            s.close()
 
 
 def mae(model: nn.Module, ds: FrameDataset, idx: np.ndarray) -> float:
@@ -86,8 +141,10 @@ def offpolicy_table(
 ) -> Table:
     """MAE on same-speed validation folds and on whole novel-speed data sets, mean across fold models.
 
-    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data).
+    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data). Novel data
+    a group's models were trained on are refused (EvaluationError) before any model runs.
     """
+    _check_all_novel(groups, data_by_speed)
     rows: list[dict[str, Any]] = []
     for arch in dict.fromkeys(g.architecture for g in groups):
         known: list[float] = []
@@ -108,8 +165,7 @@ def offpolicy_table(
             for speed, paths in data_by_speed.items():
                 if speed == g.speed:
                     continue
-                spec = g.specs[0]
-                ds = _dataset(paths, novel_config(spec.dataset, novel_skip), spec.label_field)
+                ds = _novel_dataset(g, paths, novel_skip)
                 idx = np.arange(len(ds))
                 per = [mae(load_run(r)[1], ds, idx) for r in g.runs]
                 rows.append(
@@ -154,8 +210,10 @@ def ood_study(
 ) -> tuple[Table, Table, Table]:
     """(per-fold results, mean distances as in the paper's table, AUROC per metric and point).
 
-    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data).
+    `novel_skip` > 1 cuts the novel-speed data keeping every n-th frame (synthetic faster data). Novel data
+    a group's models were trained on are refused (EvaluationError) before any model runs.
     """
+    _check_all_novel(groups, data_by_speed)
     per_fold: list[dict[str, Any]] = []
     panels = []
     for g in groups:
@@ -164,7 +222,7 @@ def ood_study(
         novel_paths = [p for s, ps in data_by_speed.items() if s != g.speed for p in ps]
         if not novel_paths:
             raise EvaluationError(f"{g.name}: give novel-speed data (a speed other than {g.speed!r})")
-        novel = _dataset(novel_paths, novel_config(g.specs[0].dataset, novel_skip), g.specs[0].label_field)
+        novel = _novel_dataset(g, novel_paths, novel_skip)
         for fold, (run, spec) in enumerate(zip(g.runs, g.specs, strict=True)):
             _, model = load_run(run)
             if not isinstance(model, Conv3DNet):

@@ -101,6 +101,13 @@ def prepare_data(spec: RunSpec, sources: Sequence[RecordSet]) -> tuple[FrameData
     return ds, make_split(ds.index.spans, spec.split)
 
 
+def mean_baseline_mae(ds: FrameDataset, split: Split) -> tuple[float, float]:
+    """(training label mean, validation MAE of always predicting it): the bar a model has to clear."""
+    train_mean = float(ds.labels[torch.from_numpy(split.train)].double().mean())
+    val = ds.labels[torch.from_numpy(split.val)].double()
+    return train_mean, float((val - train_mean).abs().mean())
+
+
 def _input_card(ds: FrameDataset, spec: RunSpec) -> dict[str, Any]:
     h, w = ds.frames.shape[1:3]
     multi = spec.dataset.frames > 1
@@ -161,10 +168,19 @@ def train_run(
         device = torch.device(result.device)
         val_mse: float | None = None
         val_mae: float | None = None
+        baseline: float | None = None
+        warnings: list[str] = []
         if len(split.val):
             val_mse, val_mae = evaluate_loss(
                 result.model, ds, split.val, batch_size=256, device=device, precision="fp32"
             )
+            train_mean, baseline = mean_baseline_mae(ds, split)
+            if not val_mae < baseline:
+                warnings.append(
+                    f"validation MAE {val_mae:.4f} is no better than always predicting the training mean "
+                    f"({train_mean:+.4f}), whose validation MAE is {baseline:.4f}: this model has not learnt "
+                    "to steer from images"
+                )
         card = _finish_run(
             spec,
             out,
@@ -182,11 +198,15 @@ def train_run(
                 else "none (split all: every sample trains)",
                 "val_mse": val_mse,
                 "val_mae": val_mae,
+                "val_mae_mean_baseline": baseline,
+                "beats_mean_baseline": None if baseline is None or val_mae is None else val_mae < baseline,
+                "batchnorm_stats_samples": result.batchnorm_samples,
                 "train_samples_per_s": result.samples_per_s,
                 "precision": result.precision,
                 "device": result.device,
             },
             result.curves(),
+            warnings,
         )
         log.write("done", run_dir=str(out), model_id=card["model_id"], **card["metrics"])
         return card
@@ -209,6 +229,7 @@ def _finish_run(
     model: nn.Module,
     metrics: dict[str, Any],
     curves: dict[str, Any],
+    warnings: list[str],
 ) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     model = model.to("cpu", memory_format=torch.contiguous_format).float().eval()  # type: ignore[call-overload]
@@ -240,6 +261,7 @@ def _finish_run(
         "seed": spec.train.seed,
         "config": spec.to_json(),
         "metrics": metrics,
+        "warnings": warnings,
         "curves": curves,
         "created_at": now.isoformat(),
         "onnx": {"file": ONNX_FILE, "sha256": onnx_sha, "opset": 17},

@@ -132,6 +132,13 @@ def open_session(path: str | Path, label_field: LabelField = "steering") -> Reco
         raise SourceError(f"{path}: {exc}") from exc
     labels = cols[label_field]
     usable = ~cols["deleted"]
+
+    def read_jpeg(i: int) -> bytes:
+        try:
+            return reader.jpeg(i)
+        except (RecordingError, OSError) as exc:  # a damaged record: a trainer error naming the frame
+            raise SourceError(f"{path}: frame {i}: {exc}") from exc
+
     if np.isnan(labels[usable]).any():
         reader.close()
         raise SourceError(f"{path}: some kept frames have no {label_field!r}; pick another label field")
@@ -145,7 +152,7 @@ def open_session(path: str | Path, label_field: LabelField = "steering") -> Reco
         steering=np.nan_to_num(labels),
         throttle=cols["throttle"],
         deleted=cols["deleted"],
-        read_jpeg=reader.jpeg,
+        read_jpeg=read_jpeg,
         label_field=label_field,
         _close=reader.close,
     )

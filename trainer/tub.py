@@ -6,6 +6,12 @@ A tub is ``manifest.json`` (five JSON lines: inputs, types, user metadata, manif
 ``catalog_N.catalog_manifest`` (one JSON line: ``created_at``, ``line_lengths`` counting the newline,
 ``path``, ``start_index``), a new pair every ``max_len`` records, and ``images/{index}_cam_image_array_.jpg``.
 Deletion only lists indexes in ``deleted_indexes``. Anything else is a `TubError` naming the file and line.
+Catalog and image names are plain file names: a name with a folder part (``../../x``, ``/etc/x``) or one that
+resolves outside the tub (a symlink) is refused, so nothing outside the tub folder is ever read.
+
+`read_tub` is strict (the first problem is a `TubError`). `scan_tub` reads a damaged tub leniently and
+lists every problem (`drivelab tub check`); `repair_tub` writes what it salvaged as a new tub
+(`drivelab tub repair`).
 """
 
 from __future__ import annotations
@@ -33,6 +39,24 @@ DEFAULT_MAX_LEN = 1000  # donkeycar's Tub default
 def image_name(index: int, key: str = IMAGE_KEY) -> str:
     """Donkey's image name: '_'.join([index, key with '/' -> '_', '.jpg']), hence the trailing underscore."""
     return "_".join([str(index), key.replace("/", "_"), ".jpg"])
+
+
+def plain_name_problem(name: str) -> str | None:
+    """Why `name` is not a plain file name inside its folder (no folder part, not absolute), or None."""
+    if not name or name in (".", "..") or "\x00" in name:
+        return f"{name!r} is not a file name"
+    if "/" in name or "\\" in name or Path(name).is_absolute():
+        return f"{name!r} is not a plain file name (a folder part or an absolute path would leave the tub)"
+    return None
+
+
+def confined_path(folder: Path, name: str) -> tuple[Path, str | None]:
+    """(folder / name, None), or the path and why it is refused: not a plain name, or it resolves outside."""
+    problem = plain_name_problem(name)
+    path = folder / name if problem is None else folder
+    if problem is None and path.resolve().parent != folder.resolve():
+        problem = f"{name!r} resolves outside {folder} (a symlink?)"
+    return path, problem
 
 
 @dataclass(frozen=True)
@@ -71,8 +95,10 @@ class Tub:
         return list(dict.fromkeys(r.session_id for r in self.records))
 
     def jpeg(self, record: TubRecord) -> bytes:
-        """The image bytes of a record, exactly as stored."""
-        p = self.path / "images" / record.image
+        """The image bytes of a record, exactly as stored; never reads outside the tub's images/ folder."""
+        p, problem = confined_path(self.path / "images", record.image)
+        if problem is not None:
+            raise TubError(f"{self.path}: image of record {record.index} refused: {problem}")
         try:
             return p.read_bytes()
         except OSError as exc:
@@ -160,6 +186,9 @@ def _parse_record(line: str, where: str, expect_index: int) -> TubRecord:
         raise TubError(f"{where}: _session_id (str) and _timestamp_ms (int) are required")
     if not isinstance(rec.get(IMAGE_KEY), str):
         raise TubError(f"{where}: {IMAGE_KEY} must name an image file")
+    bad_name = plain_name_problem(rec[IMAGE_KEY])
+    if bad_name is not None:
+        raise TubError(f"{where}: record {index}: image {bad_name}; images lie in the tub's images/ folder")
     for key in (ANGLE_KEY, THROTTLE_KEY):
         v = rec.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -168,10 +197,30 @@ def _parse_record(line: str, where: str, expect_index: int) -> TubRecord:
     return TubRecord(index=index, session_id=session, timestamp_ms=ts, values=values)
 
 
+REPAIR_HINT = (
+    "`drivelab tub check TUB` lists every problem; `drivelab tub repair TUB --out NEW` salvages the rest"
+)
+
+
 def read_tub(path: str | Path) -> Tub:
-    """Parse and check a whole tub (records and image presence); raises TubError with file and line."""
+    """Parse and check a whole tub (records and image presence); raises TubError with file and line (and,
+    for a damaged tub with a readable manifest, the check/repair hint)."""
     root = Path(path)
     inputs, types, metadata, manifest_meta, cat = _read_manifest(root)
+    try:
+        return _read_records(root, inputs, types, metadata, manifest_meta, cat)
+    except TubError as exc:
+        raise TubError(f"{exc} ({REPAIR_HINT})") from exc
+
+
+def _read_records(
+    root: Path,
+    inputs: list[str],
+    types: list[str],
+    metadata: dict[str, Any],
+    manifest_meta: dict[str, Any],
+    cat: dict[str, Any],
+) -> Tub:
     paths, current, max_len, deleted = (
         cat["paths"],
         cat["current_index"],
@@ -182,6 +231,10 @@ def read_tub(path: str | Path) -> Tub:
         raise TubError(f"{root / 'manifest.json'} line 5: paths must be a list of catalog names")
     if not isinstance(deleted, list) or not all(isinstance(i, int) for i in deleted):
         raise TubError(f"{root / 'manifest.json'} line 5: deleted_indexes must be a list of integers")
+    for name in paths:
+        bad_name = plain_name_problem(name)
+        if bad_name is not None:
+            raise TubError(f"{root / 'manifest.json'} line 5: catalog {bad_name}")
     records: list[TubRecord] = []
     for name in paths:
         start = len(records)
@@ -196,8 +249,11 @@ def read_tub(path: str | Path) -> Tub:
         raise TubError(f"{root}: deleted_indexes {bad} are outside 0..{len(records) - 1}")
     deleted_set = frozenset(deleted)
     for r in records:
-        if r.index not in deleted_set and not (root / "images" / r.image).is_file():
-            raise TubError(f"{root / 'images' / r.image}: image of record {r.index} is missing")
+        image, problem = confined_path(root / "images", r.image)
+        if problem is not None:
+            raise TubError(f"{root}: image of record {r.index} refused: {problem}")
+        if r.index not in deleted_set and not image.is_file():
+            raise TubError(f"{image}: image of record {r.index} is missing")
     return Tub(root, inputs, types, metadata, manifest_meta, int(max_len), deleted_set, records)
 
 

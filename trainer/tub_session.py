@@ -5,7 +5,10 @@ capture time (Donkey stamps after inference, so this is the best a tub offers), 
 steering, ``user/throttle`` -> throttle, ``user/mode`` -> mode (Donkey's local_angle / local become
 pilot_steering / pilot), ``pilot/angle``/``pilot/throttle`` -> pilot outputs, ``deleted_indexes`` ->
 deletion marks, tub sessions and user metadata -> session notes. Every record is validated as a frame
-header before anything is written.
+header, and every image as a whole, decodable JPEG, before anything is written: a bad one fails the import
+with a `TubError` naming the record and file (`drivelab tub check` lists them all, `drivelab tub repair`
+salvages the rest) rather than being skipped, since a silently skipped frame would change the runs a
+dataset is cut into.
 Exported tubs carry extra ``drivelab/*`` inputs (segment, seq, capture time, label) so that an exported
 session re-imports identically; donkeycar ignores inputs its models do not use."""
 
@@ -21,12 +24,14 @@ from pydantic import ValidationError
 from drivelab.core.recording import SessionMeta, SessionReader, SessionWriter, mark_deleted
 from drivelab.core.wire import FrameHeader, Mode
 from trainer.errors import TubError
+from trainer.jpeg import decode_rgb
 from trainer.tub import (
     ANGLE_KEY,
     IMAGE_KEY,
     MODE_KEY,
     SESSION_ID_RE,
     THROTTLE_KEY,
+    Tub,
     TubLayout,
     TubRow,
     read_tub,
@@ -118,6 +123,7 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
             )
         last_seq[segment] = header.seq
         rows.append((r, header, segment, wall))
+    _check_images(tub_path, tub)
     with SessionWriter.create(session_path, meta) as writer:
         for r, header, segment, wall in rows:
             jpeg = tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b""
@@ -125,6 +131,24 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
     if tub.deleted:
         mark_deleted(session_path, tub.deleted)
     return ImportReport(Path(session_path), len(tub.records), sorted(tub.deleted), tub.sessions)
+
+
+def _check_images(tub_path: str | Path, tub: Tub) -> None:
+    """Raise TubError naming every record whose image is not a whole JPEG (a deleted one may have none)."""
+    bad = []
+    for r in tub.records:
+        image = tub.path / "images" / r.image
+        if r.index in tub.deleted and not image.is_file():
+            continue
+        problem = decode_rgb(tub.jpeg(r))[1]
+        if problem is not None:
+            bad.append(f"record {r.index} ({image}): {problem}")
+    if bad:
+        more = f"; and {len(bad) - 5} more" if len(bad) > 5 else ""
+        raise TubError(
+            f"{tub_path}: {len(bad)} image(s) are not whole JPEGs: {'; '.join(bad[:5])}{more}. "
+            "`drivelab tub check` lists every problem; `drivelab tub repair TUB --out NEW` salvages the rest"
+        )
 
 
 def _session_ids(segments: list[str], created_at: float) -> dict[str, str]:
