@@ -9,8 +9,10 @@ header, and every image as a whole, decodable JPEG, before anything is written: 
 with a `TubError` naming the record and file (`drivelab tub check` lists them all, `drivelab tub repair`
 salvages the rest) rather than being skipped, since a silently skipped frame would change the runs a
 dataset is cut into.
-Exported tubs carry extra ``drivelab/*`` inputs (segment, seq, capture time, label) so that an exported
-session re-imports identically; donkeycar ignores inputs its models do not use."""
+Exported tubs carry every other frame field as a ``drivelab/<field>`` input (derived from the frame schema:
+segment, seq, capture time, label, compute and latency, speed, pose, battery voltage, ...) and the
+session's events in ``drivelab_events.jsonl`` beside the catalogs, so an exported session re-imports
+identically; donkeycar ignores inputs its models do not use and files it does not know."""
 
 from __future__ import annotations
 
@@ -21,7 +23,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from drivelab.core.recording import SessionMeta, SessionReader, SessionWriter, mark_deleted
+from drivelab.core.events import Event, EventKind, StoredEvent
+from drivelab.core.recording import FRAME_COLUMNS, SessionMeta, SessionReader, SessionWriter, mark_deleted
 from drivelab.core.wire import FrameHeader, Mode
 from trainer.errors import TubError
 from trainer.jpeg import decode_rgb
@@ -48,16 +51,34 @@ DONKEY_MODES: dict[str, Mode] = {
     "pilot": "pilot",
 }
 
-# Extra inputs of exported tubs, in manifest order, with their donkey types.
-EXTRA_INPUTS = {
-    MODE_KEY: "str",
-    "pilot/angle": "float",
-    "pilot/throttle": "float",
-    "drivelab/segment": "str",
-    "drivelab/seq": "int",
-    "drivelab/capture_time": "float",
-    "drivelab/label": "float",
+# The frame fields Donkey knows, under Donkey's keys. Every other StoredFrame field travels as
+# "drivelab/<field>" (derived from the schema, so a field added to the frame header exports and re-imports
+# with no change here); wall_time is the tub's own _timestamp_ms.
+DONKEY_KEYS: dict[str, str] = {
+    "steering": ANGLE_KEY,
+    "throttle": THROTTLE_KEY,
+    "mode": MODE_KEY,
+    "pilot_steering": "pilot/angle",
+    "pilot_throttle": "pilot/throttle",
 }
+_NOT_EXPORTED = ("type", "wall_time")
+_DONKEY_TYPES = {"float": "float", "int": "int", "pose": "vector", "object": "str"}
+# The session's events (laps, infractions, commands, ...) beside the catalogs: donkeycar ignores the file.
+EVENTS_FILE = "drivelab_events.jsonl"
+
+
+def tub_key(field: str) -> str:
+    """The tub input key of a StoredFrame field."""
+    return DONKEY_KEYS.get(field, f"drivelab/{field}")
+
+
+def exported_inputs() -> dict[str, str]:
+    """Tub input key -> donkey type of every exported frame field beside the image, angle and throttle."""
+    return {
+        tub_key(f): _DONKEY_TYPES[kind]
+        for f, kind in FRAME_COLUMNS.items()
+        if f not in _NOT_EXPORTED and tub_key(f) not in (ANGLE_KEY, THROTTLE_KEY)
+    }
 
 
 @dataclass(frozen=True)
@@ -78,11 +99,6 @@ class ImportReport:
         }
 
 
-def _opt(values: dict[str, Any], key: str) -> float | None:
-    v = values.get(key)
-    return None if v is None else float(v)
-
-
 def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = "donkey") -> ImportReport:
     """Write the tub as a new session at `session_path` (deletions kept as marks); raises TubError."""
     tub = read_tub(tub_path)
@@ -101,21 +117,19 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
     for r in tub.records:
         v = r.values
         wall = r.timestamp_ms / 1000.0
-        capture = v.get("drivelab/capture_time")
+        fields = {
+            f: v[tub_key(f)]
+            for f in FrameHeader.model_fields
+            if f != "type" and v.get(tub_key(f)) is not None
+        }
+        fields.setdefault("seq", r.index)  # a tub written by donkeycar: its index, its timestamp
+        fields.setdefault("capture_time", wall)
+        fields["mode"] = DONKEY_MODES.get(str(v.get(MODE_KEY, "user")), "user")
         try:
-            header = FrameHeader(
-                seq=int(v.get("drivelab/seq", r.index)),
-                capture_time=float(capture) if capture is not None else wall,
-                steering=float(v[ANGLE_KEY]),
-                throttle=float(v[THROTTLE_KEY]),
-                mode=DONKEY_MODES.get(str(v.get(MODE_KEY, "user")), "user"),
-                pilot_steering=_opt(v, "pilot/angle"),
-                pilot_throttle=_opt(v, "pilot/throttle"),
-                label=_opt(v, "drivelab/label"),
-            )
+            header = FrameHeader.model_validate(fields)
         except (ValidationError, TypeError, ValueError) as exc:
             raise TubError(f"{tub_path}: record {r.index} cannot be stored: {exc}") from exc
-        segment = str(v.get("drivelab/segment", r.session_id))
+        segment = str(v.get(tub_key("segment"), r.session_id))
         if segment in last_seq and header.seq <= last_seq[segment]:
             raise TubError(
                 f"{tub_path}: record {r.index}: seq {header.seq} is not after {last_seq[segment]} in "
@@ -124,13 +138,36 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
         last_seq[segment] = header.seq
         rows.append((r, header, segment, wall))
     _check_images(tub_path, tub)
+    events = _read_events(Path(tub_path))
     with SessionWriter.create(session_path, meta) as writer:
         for r, header, segment, wall in rows:
             jpeg = tub.jpeg(r) if (tub.path / "images" / r.image).is_file() else b""
             writer.append(header, jpeg, segment=segment, wall_time=wall)
+        for ev in events:
+            writer.append_event(
+                Event.model_validate(ev.model_dump(exclude={"wall_time", "segment"})),
+                wall_time=ev.wall_time,
+                segment=ev.segment,
+            )
     if tub.deleted:
         mark_deleted(session_path, tub.deleted)
     return ImportReport(Path(session_path), len(tub.records), sorted(tub.deleted), tub.sessions)
+
+
+def _read_events(tub_path: Path) -> list[StoredEvent]:
+    """The events a drivelab export put beside the catalogs (none for a tub donkeycar wrote)."""
+    path = tub_path / EVENTS_FILE
+    if not path.is_file():
+        return []
+    events = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        try:
+            events.append(StoredEvent.model_validate_json(line))
+        except ValidationError as exc:
+            raise TubError(
+                f"{path}:{n}: not a session event: {exc.errors(include_url=False)[0]['msg']}"
+            ) from exc
+    return events
 
 
 def _check_images(tub_path: str | Path, tub: Tub) -> None:
@@ -163,7 +200,7 @@ def export_session(session_path: str | Path, tub_path: str | Path, *, max_len: i
     """Write a session as a Donkey tub v2 folder (deletion marks -> deleted_indexes); returns its path."""
     with SessionReader(session_path) as reader:
         records = list(reader)
-        meta, deleted = reader.meta, sorted(reader.deleted)
+        meta, deleted, events = reader.meta, sorted(reader.deleted), reader.events()
     if any(not r.jpeg for r in records if r.index not in reader.deleted):
         raise TubError(f"{session_path}: a kept frame has no image, so it cannot be exported")
     ids = _session_ids(list(dict.fromkeys(r.segment for r in records)), meta.created_at)
@@ -172,25 +209,25 @@ def export_session(session_path: str | Path, tub_path: str | Path, *, max_len: i
             session_id=ids[r.segment],
             timestamp_ms=round(r.wall_time * 1000),
             values={
-                ANGLE_KEY: r.steering,
-                THROTTLE_KEY: r.throttle,
-                MODE_KEY: r.mode,
-                "pilot/angle": r.pilot_steering,
-                "pilot/throttle": r.pilot_throttle,
-                "drivelab/segment": r.segment,
-                "drivelab/seq": r.seq,
-                "drivelab/capture_time": r.capture_time,
-                "drivelab/label": r.label,
+                tub_key(f): (list(value) if isinstance(value, tuple) else value)
+                for f in FRAME_COLUMNS
+                if f not in _NOT_EXPORTED and (value := getattr(r, f)) is not None
             },
             jpeg=r.jpeg,
         )
         for r in records
     ]
-    inputs = [IMAGE_KEY, ANGLE_KEY, THROTTLE_KEY, *EXTRA_INPUTS]
-    types = ["image_array", "float", "float", *EXTRA_INPUTS.values()]
+    extra = exported_inputs()
+    inputs = [IMAGE_KEY, ANGLE_KEY, THROTTLE_KEY, *extra]
+    types = ["image_array", "float", "float", *extra.values()]
     tub_notes = meta.notes.get("tub", {}) if isinstance(meta.notes.get("tub"), dict) else {}
     metadata = dict(tub_notes.get("metadata", {}))
     layout = TubLayout(
         inputs=inputs, types=types, metadata=metadata, max_len=max_len, created_at=meta.created_at
     )
-    return write_tub(tub_path, rows, layout, deleted)
+    out = write_tub(tub_path, rows, layout, deleted)
+    marks = (EventKind.DELETE, EventKind.RESTORE)  # the tub's deleted_indexes hold their outcome
+    lines = [e.model_dump_json(exclude_none=True) + "\n" for e in events if e.kind not in marks]
+    if lines:
+        (out / EVENTS_FILE).write_text("".join(lines), encoding="utf-8")
+    return out

@@ -141,7 +141,7 @@ def _column_kind(annotation: Any) -> str:
 
 
 # Column kinds of the stored fields, derived from the one schema (the literal "type" is left out).
-_COLUMNS: dict[str, str] = {
+FRAME_COLUMNS: dict[str, str] = {
     name: _column_kind(f.annotation) for name, f in StoredFrame.model_fields.items() if name != "type"
 }
 
@@ -950,7 +950,7 @@ class SessionReader:
             "index": np.arange(n, dtype=np.int64),
             "deleted": np.array([j in self.deleted for j in range(n)], dtype=bool),
         }
-        for name, kind in _COLUMNS.items():
+        for name, kind in FRAME_COLUMNS.items():
             if kind == "float":
                 cols[name] = np.array([h.get(name, math.nan) for h in headers], dtype=np.float64)
             elif kind == "int":

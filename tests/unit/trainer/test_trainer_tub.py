@@ -138,3 +138,37 @@ def test_a_tub_with_records_out_of_order_is_refused_and_leaves_nothing(tmp_path:
     with pytest.raises(TubError, match="not after"):
         import_tub(shuffled, tmp_path / "session")
     assert not (tmp_path / "session").exists()
+
+
+def test_every_frame_field_and_the_events_survive_export_and_import(tmp_path: Path) -> None:
+    """The tub mapping is derived from the frame schema: pose, speed, latency, battery_v ... and the
+    session's laps and commands come back; only deletion marks travel as Donkey's deleted_indexes."""
+    from drivelab.core.events import Event, EventKind, EventSource
+    from drivelab.core.recording import SessionMeta, SessionWriter, mark_deleted
+    from drivelab.core.wire import FrameHeader
+
+    src = tmp_path / "src"
+    meta = SessionMeta(session_id="src", car_id="sim-1", created_at=1.7e9, source="live")
+    jpeg = FIXTURE_TUB.joinpath("images", "0_cam_image_array_.jpg").read_bytes()
+    with SessionWriter.create(src, meta) as w:
+        for i in range(6):
+            h = FrameHeader(
+                seq=i + 1, capture_time=5.0 + 0.05 * i, steering=0.1 * i, throttle=0.3, mode="pilot_steering",
+                pilot_steering=0.1 * i, label=0.2, compute_ms=24.0, latency_ms=26.0, speed=1.2,
+                pose=(1.0, 2.0, 0.5 * i), battery_v=7.9 - 0.01 * i,
+            )  # fmt: skip
+            w.append(h, jpeg, segment="boot-1", wall_time=1.7e9 + 0.05 * i)
+        lap = Event(kind=EventKind.LAP, source=EventSource.SIM, eseq=1, lap=1, lap_time_s=14.2, seq=4)
+        w.append_event(lap, wall_time=1.7e9 + 0.2, segment="boot-1")
+        w.append_event(
+            Event(kind=EventKind.THROTTLE, source=EventSource.OPERATOR, data={"throttle": 0.3}),
+            wall_time=1.7e9,
+        )
+    mark_deleted(src, [2])
+    export_session(src, tmp_path / "tub")
+    import_tub(tmp_path / "tub", tmp_path / "back")
+    with SessionReader(src) as a, SessionReader(tmp_path / "back") as b:
+        assert [r.model_dump(exclude={"index"}) for r in a] == [r.model_dump(exclude={"index"}) for r in b]
+        assert b.deleted == {2}
+        kept = [e for e in a.events() if e.kind != "delete"]
+        assert [e.model_dump() for e in b.events() if e.kind != "delete"] == [e.model_dump() for e in kept]
