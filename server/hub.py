@@ -269,6 +269,8 @@ class CarHub:
         if event.source not in CAR_EVENT_SOURCES:
             raise wire.InvalidValue(f"event: a car may not speak for the {event.source}")
         boot = link.boot_id
+        if event.eseq > max(link.eseen.get(boot, 0), 0) + MAX_SEQ_JUMP:  # as for frames: no poisoned boot
+            raise wire.InvalidValue(f"event eseq {event.eseq} jumps more than {MAX_SEQ_JUMP} ahead")
         link.last_seen = time.time()
         if event.eseq > link.eseen.get(boot, -1):
             active = self.recorder.active.get(link.car_id)

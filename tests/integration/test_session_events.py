@@ -349,7 +349,10 @@ def test_kill_9_keeps_every_acknowledged_event(
     assert [(e["segment"], e["eseq"]) for e in page["events"]] == [(e.segment, e.eseq) for e in stored]
 
 
-@pytest.mark.parametrize(("kind", "fields"), [("delete", {"ranges": [[0, 5]]}), ("throttle", {}), ("lap", {"ranges": [[0, 1]]})])
+@pytest.mark.parametrize(
+    ("kind", "fields"),
+    [("delete", {"ranges": [[0, 5]]}), ("throttle", {}), ("lap", {"ranges": [[0, 1]]}), ("lap", {"eseq": 2**62})],
+)
 def test_a_car_cannot_delete_frames_or_claim_operator_events(
     live_server: LiveServer, kind: str, fields: dict[str, Any]
 ) -> None:
