@@ -351,7 +351,12 @@ def test_kill_9_keeps_every_acknowledged_event(
 
 @pytest.mark.parametrize(
     ("kind", "fields"),
-    [("delete", {"ranges": [[0, 5]]}), ("throttle", {}), ("lap", {"ranges": [[0, 1]]}), ("lap", {"eseq": 2**62})],
+    [
+        ("delete", {"ranges": [[0, 5]]}),
+        ("throttle", {}),
+        ("lap", {"ranges": [[0, 1]]}),
+        ("lap", {"eseq": 2**62}),
+    ],
 )
 def test_a_car_cannot_delete_frames_or_claim_operator_events(
     live_server: LiveServer, kind: str, fields: dict[str, Any]
