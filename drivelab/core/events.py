@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -133,8 +133,3 @@ def merge_ranges(ranges: Iterable[Range]) -> list[Range]:
 def chunk_ranges(ranges: Sequence[Range], size: int = MAX_RANGES) -> list[tuple[Range, ...]]:
     """Split ranges into event-sized tuples (each at most `size`)."""
     return [tuple(ranges[i : i + size]) for i in range(0, len(ranges), size)]
-
-
-def event_json(ev: Event) -> dict[str, Any]:
-    """The event as a JSON-able dict (what REST and the viewer send)."""
-    return ev.model_dump(mode="json")
