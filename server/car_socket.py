@@ -66,7 +66,7 @@ async def car_endpoint(ws: WebSocket) -> None:
             raise AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
         link = await hub.connect(hello, out, lambda code, reason: ws.close(code, reason))
         sender = asyncio.create_task(_sender(ws, out))
-        await _serve(ws, hub, link, RateBudget(ws.app.state.settings.car_budget))
+        await _serve(ws, hub, link, out, RateBudget(ws.app.state.settings.car_budget))
     except (wire.WireError, AuthError) as exc:
         who = link.car_id if link else token_car
         log.warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
@@ -96,12 +96,18 @@ async def car_endpoint(ws: WebSocket) -> None:
             hub.disconnect(link, out)
 
 
-async def _serve(ws: WebSocket, hub: CarHub, link: CarLink, budget: RateBudget) -> None:
+async def _serve(
+    ws: WebSocket, hub: CarHub, link: CarLink, out: asyncio.Queue[str], budget: RateBudget
+) -> None:
     while True:
         data = await _receive(ws)
+        if link.out is not out:  # a newer connection of this car took over: what we still read is not its
+            return
         wait = budget.charge(len(data))
         if wait > 0:  # over budget: this car's socket is not read meanwhile (backpressure on it alone)
             await asyncio.sleep(wait)
+            if link.out is not out:
+                return
         msg = wire.decode_car_message(data)
         if isinstance(msg, wire.Frame):
             hub.on_frame(link, msg)

@@ -162,6 +162,7 @@ class CarHub:
         """Register a car that said hello; replaces (closes) an older link of the same car."""
         # A session left recording by a crash continues; reopening scans its files, so not on the loop. Done
         # before the link shows as connected, so a REST start cannot race the resume.
+        self._gone_since.pop(hello.car_id, None)  # before the resume: the car is back, nothing interrupts it
         await self.recorder.resume(hello.car_id)
         link = self.cars.get(hello.car_id)
         if link is not None and link.connected and link.close is not None:
@@ -461,9 +462,10 @@ class CarHub:
             failed = in_batch - done
         closing = [c for c in later if c not in acked and c not in failed]
         if closing:
-            await self.recorder.wait_closed(closing)
+            not_closed = await self.recorder.wait_closed(closing)  # a failed close: nothing to acknowledge
             for car_id in closing:
-                self._send_acks(*snapshot[car_id])
+                if car_id not in not_closed:
+                    self._send_acks(*snapshot[car_id])
         for car_id in failed & snapshot.keys():
             link = snapshot[car_id][0]
             link.ack_pending = True

@@ -151,7 +151,7 @@ class FrameMarks(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     # strict: [true], ["3"] or 4.0 are not frame indexes
-    indexes: Annotated[list[Annotated[StrictInt, Field(ge=0)]], Field(max_length=1_000_000)] = []
+    indexes: Annotated[list[Annotated[StrictInt, Field(ge=0)]], Field(max_length=100_000)] = []
     ranges: Annotated[list[tuple[StrictInt, StrictInt]], Field(max_length=100_000)] = []
 
     @model_validator(mode="after")

@@ -13,6 +13,7 @@ import logging
 import os
 import secrets
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -103,13 +104,34 @@ class Recorder:
         self._closing: dict[str, asyncio.Future[None]] = {}  # cars whose stop is closing the writer
         self._progress_at = time.monotonic()
         self._started = time.monotonic()
+        self._car_locks: dict[str, asyncio.Lock] = {}
+        self._trash_lock = threading.Lock()
 
     # ---- lifecycle ----------------------------------------------------------------------------------
 
     # self.active is changed only on the event loop's thread (the commit task iterates it); the blocking
     # part of start and resume (files, fsync, database) runs in the pool.
 
+    # One lock per car serialises start, resume, stop and the closing of an interrupted or crash-left
+    # session: a car reconnecting while its session is being stopped or interrupted waits, then sees the
+    # session's new status (it used to reopen files another stop was closing). Trash moves share one lock.
+
+    def _car_lock(self, car_id: str) -> asyncio.Lock:
+        return self._car_locks.setdefault(car_id, asyncio.Lock())
+
     async def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+        async with self._car_lock(car_id):
+            return await self._start(car_id, state, source=source)
+
+    async def resume(self, car_id: str) -> ActiveRecording | None:
+        async with self._car_lock(car_id):
+            return await self._resume(car_id)
+
+    async def stop(self, car_id: str, *, status: str = STOPPED) -> SessionRow:
+        async with self._car_lock(car_id):
+            return await self._stop(car_id, status=status)
+
+    async def _start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
         """Open a new session for car_id (files and database in the pool); raises AlreadyRecording."""
         if car_id in self.active or car_id in self._opening:
             raise AlreadyRecording(f"car {car_id} is already recording")
@@ -153,7 +175,7 @@ class Recorder:
         log.info("car %s: recording session %s", car_id, session_id)
         return row, ActiveRecording(session_id, car_id, writer)
 
-    async def resume(self, car_id: str) -> ActiveRecording | None:
+    async def _resume(self, car_id: str) -> ActiveRecording | None:
         """Reopen a session the database still marks recording (server restarted mid-session).
 
         The scan of the session's files runs in the pool."""
@@ -227,7 +249,7 @@ class Recorder:
             self._pool, lambda: rec.append_events(row.path, rest, wall_time=time.time())
         )
 
-    async def stop(self, car_id: str, *, status: str = STOPPED) -> SessionRow:
+    async def _stop(self, car_id: str, *, status: str = STOPPED) -> SessionRow:
         """Commit and close the car's session as `status` (stopped, or interrupted); raises NotRecording."""
         active = self.active.pop(car_id, None)
         if active is None:
@@ -238,6 +260,9 @@ class Recorder:
         self._closing[car_id] = closing
         try:
             await closing
+        except OSError as exc:  # the last fsync failed: nothing after the last commit is durable
+            log.error("session %s: close failed: %r", active.session_id, exc)
+            raise RecorderError(f"session {active.session_id} could not be closed: {exc}") from exc
         finally:
             self._closing.pop(car_id, None)
         return await loop.run_in_executor(self._pool, self._finish, active, status)
@@ -246,28 +271,33 @@ class Recorder:
         """Close as `interrupted` the recordings whose car has been gone for `after_s` (car_gone_since:
         car id -> time.monotonic() when its link dropped), and the sessions a crash left marked recording
         whose car has not come back since; each resumes when its car reconnects."""
+        out = []
+        for car_id in list(self.active):
+            async with self._car_lock(car_id):  # re-checked under the lock: the car may be back by now
+                gone = car_gone_since.get(car_id)
+                if car_id in self.active and gone is not None and time.monotonic() - gone >= after_s:
+                    out.append(await self._stop(car_id, status=INTERRUPTED))
         now = time.monotonic()
-        out = [
-            await self.stop(car_id, status=INTERRUPTED)
-            for car_id in list(self.active)
-            if car_id in car_gone_since and now - car_gone_since[car_id] >= after_s
-        ]
         if now - self._started >= after_s:
             loop = asyncio.get_running_loop()
             for row in await loop.run_in_executor(self._pool, self.db.sessions_with_status, RECORDING):
-                if row.car_id not in self.active and row.car_id not in self._opening:
-                    out.append(await loop.run_in_executor(self._pool, self._close_orphan, row, INTERRUPTED))
+                closed = await self._close_orphan_locked(row.id, row.car_id, INTERRUPTED)
+                if closed is not None:
+                    out.append(closed)
         for row in out:
             log.info(
                 "session %s of car %s interrupted: its car has been gone %.0f s", row.id, row.car_id, after_s
             )
         return out
 
-    async def wait_closed(self, car_ids: Iterable[str]) -> None:
-        """Until the stops in progress of these cars have closed their writers (synced the last frames)."""
-        pending = [self._closing[c] for c in car_ids if c in self._closing]
-        if pending:
-            await asyncio.gather(*(asyncio.shield(f) for f in pending), return_exceptions=True)
+    async def wait_closed(self, car_ids: Iterable[str]) -> set[str]:
+        """Until the stops in progress of these cars have closed their writers (synced the last frames);
+        returns the cars whose close failed (their last frames are not durable: never acknowledge them)."""
+        pending = {c: self._closing[c] for c in car_ids if c in self._closing}
+        if not pending:
+            return set()
+        results = await asyncio.gather(*(asyncio.shield(f) for f in pending.values()), return_exceptions=True)
+        return {c for c, r in zip(pending, results, strict=True) if isinstance(r, BaseException)}
 
     def _write_progress(self, rows: list[tuple[str, int, float | None, float | None]]) -> None:
         try:
@@ -295,7 +325,22 @@ class Recorder:
             raise SessionMissing(f"no session {session_id}")
         if row.status not in (RECORDING, INTERRUPTED):
             raise NotRecording(f"session {session_id} is not recording")
-        return await loop.run_in_executor(self._pool, self._close_orphan, row)
+        closed = await self._close_orphan_locked(row.id, row.car_id, STOPPED, also=(INTERRUPTED,))
+        if closed is None:  # its car came back and resumed it meanwhile: stop that recording
+            return await self.stop_session(session_id)
+        return closed
+
+    async def _close_orphan_locked(
+        self, session_id: str, car_id: str, status: str, also: tuple[str, ...] = ()
+    ) -> SessionRow | None:
+        """Close a session no writer has open, under its car's lock; None if it is being recorded again."""
+        async with self._car_lock(car_id):
+            loop = asyncio.get_running_loop()
+            row = await loop.run_in_executor(self._pool, self.db.get_session, session_id)
+            busy = any(a.session_id == session_id for a in self.active.values()) or car_id in self._opening
+            if row is None or busy or row.status not in (RECORDING, *also):
+                return None
+            return await loop.run_in_executor(self._pool, self._close_orphan, row, status)
 
     def _close_orphan(self, row: SessionRow, status: str = STOPPED) -> SessionRow:
         with rec.SessionReader(row.path) as r:
@@ -373,6 +418,18 @@ class Recorder:
     # ---- stored sessions ----------------------------------------------------------------------------
 
     def delete_session(self, session_id: str) -> SessionRow:
+        with self._trash_lock:
+            return self._delete_session(session_id)
+
+    def restore_session(self, session_id: str) -> SessionRow:
+        with self._trash_lock:
+            return self._restore_session(session_id)
+
+    def purge(self, session_ids: Iterable[str] | None = None, older_than_s: float = 0.0) -> list[str]:
+        with self._trash_lock:
+            return self._purge(session_ids, older_than_s)
+
+    def _delete_session(self, session_id: str) -> SessionRow:
         """Move the session folder to trash (one atomic rename, restorable) and mark the row deleted."""
         row = self.db.get_session(session_id)
         if row is None or row.status == DELETED:
@@ -388,7 +445,7 @@ class Recorder:
         assert out is not None
         return out
 
-    def restore_session(self, session_id: str) -> SessionRow:
+    def _restore_session(self, session_id: str) -> SessionRow:
         """Undo delete_session."""
         row = self.db.get_session(session_id)
         if row is None or row.status != DELETED:
@@ -401,7 +458,7 @@ class Recorder:
         assert out is not None
         return out
 
-    def purge(self, session_ids: Iterable[str] | None = None, older_than_s: float = 0.0) -> list[str]:
+    def _purge(self, session_ids: Iterable[str] | None = None, older_than_s: float = 0.0) -> list[str]:
         """Delete for good the trashed sessions (all, or those named) deleted at least `older_than_s`
         ago: their folders are removed and their rows forgotten. Returns the purged ids."""
         wanted = None if session_ids is None else set(session_ids)

@@ -27,7 +27,9 @@ PUBLIC_PATHS = frozenset({"/api/health"})
 DEFAULT_BODY_LIMIT = 1024 * 1024  # JSON bodies of this API are small (a mark list of 10^5 indexes fits)
 # (method, path prefix) -> body limit in bytes, most specific first; routes that take files go here.
 BODY_LIMITS: tuple[tuple[str, str, int], ...] = (
-    ("POST", "/api/sessions/", 16 * 1024 * 1024),  # mark lists of up to 10^6 indexes
+    # mark lists of up to 10^5 indexes (ranges cover more); FastAPI parses JSON bodies on the event loop,
+    # so a bigger body would hold every car's heartbeats while it parses
+    ("POST", "/api/sessions/", 2 * 1024 * 1024),
 )
 
 

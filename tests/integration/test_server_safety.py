@@ -303,3 +303,45 @@ def test_a_flooding_car_trips_no_other_cars_watchdog(live_server: LiveServer) ->
     for car_id, times in beats.items():
         gap = max(b - a for a, b in itertools.pairwise(times))
         assert gap < 0.5, f"{car_id} went {gap:.3f} s without a heartbeat: its watchdog would have tripped"
+
+
+def test_a_replaced_connection_no_longer_speaks_for_the_car(live_server: LiveServer) -> None:
+    """The old socket's backlog, read after a new connection of the same car took over, used to be
+    recorded (and acked) under the new boot, so the new boot's own frames were dropped as resends."""
+    frame_head = '{"type":"frame","seq":%d,"capture_time":1.0,"steering":0.0,"throttle":0.0,"mode":"user"}'
+
+    async def run() -> str:
+        async with connect(live_server.car_url("car-r2"), compression=None) as old:
+            await old.send(_hello("car-r2"))  # boot b1
+            await asyncio.sleep(0.3)
+            async with httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as c:
+                sid = str((await c.post("/api/sessions", json={"car_id": "car-r2"})).json()["session_id"])
+                flooding = True
+
+                async def backlog() -> None:  # keeps the server reading the old socket while b2 connects
+                    seq = 5_000_000
+                    with contextlib.suppress(ConnectionClosed):
+                        while flooding:
+                            seq += 1
+                            await old.send(_raw_frame(frame_head % seq))
+                            if seq % 20 == 0:
+                                await asyncio.sleep(0)
+
+                flood = asyncio.create_task(backlog())
+                await asyncio.sleep(0.2)
+                async with WireCar(live_server.car_url("car-r2"), "car-r2", boot_id="b2") as new:
+                    await asyncio.sleep(0.3)
+                    flooding = False
+                    await flood
+                    for seq in range(1, 21):
+                        await new.send_frame(seq, JPEG)
+                    await new.wait_acked(20)
+                    assert new.acked_seq == 20  # its own frames, not the old boot's seqs
+                assert (await c.post(f"/api/sessions/{sid}/stop")).status_code == 200
+                frames = (await c.get(f"/api/sessions/{sid}/frames", params={"limit": 5000})).json()["frames"]
+        mine = [f["seq"] for f in frames if f["segment"] == "b2"]
+        assert mine == list(range(1, 21))
+        assert all(f["segment"] == "b1" for f in frames if f["seq"] > 20)
+        return sid
+
+    asyncio.run(run())

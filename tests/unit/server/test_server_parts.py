@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from drivelab.core import wire
 from server import cli
 from server.db import Database
@@ -180,3 +182,47 @@ def test_commit_loop_survives_an_unexpected_error(tmp_path: Path) -> None:
     assert len(calls) >= 2
     recorder.close()
     db.close()
+
+
+def test_no_frame_ack_when_the_final_close_fails(tmp_path: Path) -> None:
+    """A close whose last fsync fails made nothing after the last commit durable: no ack may claim it."""
+    from server.recorder import RecorderError
+
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=1)
+
+    async def run() -> list[int]:
+        hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
+        await hub.start()
+        out: asyncio.Queue[str] = asyncio.Queue()
+
+        async def close(code: int, reason: str) -> None:
+            pass
+
+        link = await hub.connect(_hello("c1", "b1"), out, close)
+        await recorder.start("c1", link.state)
+        writer = recorder.active["c1"].writer
+
+        def failing_close() -> None:
+            time.sleep(0.05)
+            raise OSError(5, "EIO on the final fsync")
+
+        writer.close = failing_close  # type: ignore[method-assign]
+        writer.sync = lambda: writer.durable  # type: ignore[method-assign]  # nothing reaches the disk
+        for seq in range(1, 4):
+            hub.on_frame(link, _frame(seq))
+        with pytest.raises(RecorderError, match="could not be closed"):
+            await recorder.stop("c1")
+        await asyncio.sleep(0.3)
+        await hub.stop()
+        acks = []
+        while not out.empty():
+            msg = wire.decode_server_message(out.get_nowait())
+            if isinstance(msg, wire.FrameAck):
+                acks.append(msg.seq)
+        return acks
+
+    acks = asyncio.run(run())
+    recorder._pool.shutdown()
+    db.close()
+    assert acks == []
