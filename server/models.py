@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 from drivelab.core.events import StoredEvent
 from drivelab.core.recording import FrameRecord, StoredFrame
@@ -125,7 +125,7 @@ class TrashPurge(BaseModel):
     model_config = ConfigDict(extra="forbid")
     confirm: Literal["purge"]  # purging cannot be undone: say so
     session_ids: Annotated[list[Ident], Field(max_length=10_000)] | None = None
-    older_than_s: Annotated[float, Field(ge=0.0)] = 0.0
+    older_than_s: Annotated[StrictFloat | StrictInt, Field(ge=0)] = 0.0  # "5" or true are not seconds
 
 
 class TrashPurged(BaseModel):

@@ -73,6 +73,10 @@ def test_trash_is_purged_for_good_and_a_vanished_trash_is_handled(live_server: L
             assert c.delete(f"/api/sessions/{sid}", params={"confirm": sid}).status_code == 200
         # without confirm nothing happens; a young session survives older_than_s
         assert c.post("/api/sessions/trash/purge", json={}).status_code == 422
+        assert (
+            c.post("/api/sessions/trash/purge", json={"confirm": "purge", "older_than_s": "5"}).status_code
+            == 422
+        )
         r = c.post("/api/sessions/trash/purge", json={"confirm": "purge", "older_than_s": 3600})
         assert r.json() == {"purged": []}
         r = c.post("/api/sessions/trash/purge", json={"confirm": "purge", "session_ids": [gone]})
