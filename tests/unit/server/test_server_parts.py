@@ -91,6 +91,20 @@ def test_hub_dedups_records_and_acks_once_durable(tmp_path: Path) -> None:
     db.close()
 
 
+async def _recording_hub(recorder: Recorder) -> tuple[CarHub, Any, asyncio.Queue[str]]:
+    """A started hub (no commit window, no ack pacing) with car c1 (boot b1) connected and recording."""
+    hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
+    await hub.start()
+    out: asyncio.Queue[str] = asyncio.Queue()
+
+    async def close(code: int, reason: str) -> None:
+        pass
+
+    link = await hub.connect(_hello("c1", "b1"), out, close)
+    await recorder.start("c1", link.state)
+    return hub, link, out
+
+
 def test_no_frame_ack_before_a_stopping_session_is_durable(tmp_path: Path) -> None:
     """Stop takes the car out of the commit batch: no ack for its last frames until close synced them."""
     db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
@@ -98,15 +112,7 @@ def test_no_frame_ack_before_a_stopping_session_is_durable(tmp_path: Path) -> No
     closed = threading.Event()
 
     async def run() -> tuple[list[wire.FrameAck], bool]:
-        hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
-        await hub.start()
-        out: asyncio.Queue[str] = asyncio.Queue()
-
-        async def close(code: int, reason: str) -> None:
-            pass
-
-        link = await hub.connect(_hello("c1", "b1"), out, close)
-        await recorder.start("c1", link.state)
+        hub, link, out = await _recording_hub(recorder)
         writer = recorder.active["c1"].writer
         real_close = writer.close
 
@@ -192,15 +198,7 @@ def test_no_frame_ack_when_the_final_close_fails(tmp_path: Path) -> None:
     recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=1)
 
     async def run() -> list[int]:
-        hub = CarHub(recorder, commit_interval_s=0.0, ack_interval_s=0.0)
-        await hub.start()
-        out: asyncio.Queue[str] = asyncio.Queue()
-
-        async def close(code: int, reason: str) -> None:
-            pass
-
-        link = await hub.connect(_hello("c1", "b1"), out, close)
-        await recorder.start("c1", link.state)
+        hub, link, out = await _recording_hub(recorder)
         writer = recorder.active["c1"].writer
 
         def failing_close() -> None:
