@@ -65,6 +65,7 @@ class AgentConfig:
     spool_frames: int = 2400  # two minutes at 20 Hz
     spool_bytes: int = 64 * 1024 * 1024
     frame_queue: int = 64
+    track: str | None = None  # the track it drives (the simulator's, or the operator's name for a real one)
 
     def __post_init__(self) -> None:
         if self.mode not in wire.MODES:
@@ -152,7 +153,13 @@ class CarAgent:
             model_id=model.model_id if model is not None else None,
             link_ok=self.guard.link_ok(),
             stop_reason=None if self.guard.allowed() else (self.guard.stop_reason or "no link"),
+            teacher_speed_m_s=self._teacher_speed(),
+            pipelined=self.loop.delay.pipelined,
         )
+
+    def _teacher_speed(self) -> float | None:
+        teacher = self.pilot.teacher
+        return teacher.target_speed_m_s() if isinstance(teacher, SpeedSettable) else None
 
     def _hello(self, offset: float, rtt: float | None) -> wire.Hello:
         caps = ["user", "onnx", "artificial_delay", "shadow"] + (["teacher"] if self.pilot.teacher else [])
@@ -167,6 +174,7 @@ class CarAgent:
             clock_offset_s=offset,
             clock_rtt_s=rtt,
             agent_version=__version__,
+            track=self.config.track,
             state=self.state(),
         )
 

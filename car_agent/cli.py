@@ -72,8 +72,11 @@ def add_commands(subparsers: Any) -> None:
     )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (testing)")
     sim = p.add_argument_group("simulated car (--backend sim)")
-    sim.add_argument(
-        "--track", default="tartu17", help="built-in track name or track JSON file (default tartu17)"
+    p.add_argument(
+        "--track",
+        default=None,
+        help="sim: built-in track name or track JSON file (default tartu17); a real car: the track's name, "
+        "recorded with its sessions",
     )
     sim.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     sim.add_argument(
@@ -116,6 +119,7 @@ def run_car(args: argparse.Namespace) -> int:
             from drivelab.sim import SimConfig, SimError, make_sim
 
             try:
+                args.track = args.track or "tartu17"
                 car = make_sim(SimConfig(track=args.track, seed=args.seed), realtime=True, speed=args.speed)
             except (SimError, ValueError) as exc:
                 print(f"drivelab car: simulator: {exc}", file=sys.stderr)
@@ -140,6 +144,7 @@ def run_car(args: argparse.Namespace) -> int:
             armed_at_start=is_sim if args.arm is None else args.arm,
             heartbeat_timeout_s=args.heartbeat_timeout,
             jpeg_quality=args.jpeg_quality,
+            track=args.track,
         )
         agent = CarAgent(
             config,

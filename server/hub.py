@@ -69,6 +69,7 @@ class CarLink:
 
     car_id: str
     backend: str = ""
+    track: str | None = None
     boot_id: str = ""
     connected: bool = False
     state: wire.CarState | None = None
@@ -175,6 +176,7 @@ class CarHub:
             link = CarLink(hello.car_id)
             self.cars[hello.car_id] = link
         link.backend = hello.backend
+        link.track = hello.track
         link.boot_id = hello.boot_id
         link.state = hello.state
         link.model_id = hello.model_id

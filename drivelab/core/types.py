@@ -136,6 +136,10 @@ class SpeedSettable(Protocol):
 
     def set_target_speed(self, speed_m_s: float) -> None: ...
 
+    def target_speed_m_s(self) -> float | None:
+        """The speed (m/s) it drives to now; None while it drives a fixed throttle instead."""
+        ...
+
 
 @runtime_checkable
 class LatencyAware(Protocol):

@@ -45,6 +45,11 @@ class CarPublic(_Msg):
     throttle: float | None
     steering_trim: float | None
     artificial_delay_ms: float | None
+    teacher_speed_m_s: (
+        float | None
+    )  # the simulator teacher's target speed (None: no teacher, or fixed throttle)
+    pipelined: bool | None
+    track: str | None  # the track it drives, as its hello said
     armed: bool | None
     estopped: bool | None
     stop_reason: str | None  # why the car is stopped, as it reports it ("estop", "watchdog", ...)

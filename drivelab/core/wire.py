@@ -31,7 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from drivelab.core.errors import AuthError, DrivelabError
 from drivelab.core.events import Event, Seconds, Seq, Text
 
-PROTOCOL_VERSION = 2  # 2: events carry `eseq` and are acknowledged (event_ack)
+# 2: events carry `eseq` and are acknowledged (event_ack); 3: hello.track, state.teacher_speed_m_s and .pipelined
+PROTOCOL_VERSION = 3
 FRAME_MAGIC = b"DLFR"
 _PREFIX = struct.Struct(">4sBH")  # magic, protocol version, header length
 FRAME_PREFIX_BYTES = _PREFIX.size
@@ -110,6 +111,10 @@ class CarState(_Msg):
     model_id: ModelId | None
     link_ok: bool
     stop_reason: Text | None = None  # why the car is stopped, when it is ("estop", "watchdog", "not armed")
+    # the simulator teacher's target speed (m/s; its profile's cap), None without a teacher or while it drives
+    # a fixed throttle
+    teacher_speed_m_s: Annotated[float, Field(ge=0.0, le=6.0)] | None = None
+    pipelined: bool = False  # frames keep coming at hz while commands wait in the delay line
 
 
 # ---- car -> server ---------------------------------------------------------------------------------------
@@ -129,6 +134,8 @@ class Hello(_Msg):
     clock_offset_s: Seconds
     clock_rtt_s: Annotated[float, Field(ge=0.0, le=60.0)] | None = None
     agent_version: Annotated[str, Field(max_length=64)] = ""
+    # the track it drives: the simulator's track name or file, or what the operator gave a real car (--track)
+    track: Annotated[str, Field(max_length=200)] | None = None
     state: CarState
 
 

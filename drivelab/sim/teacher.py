@@ -112,6 +112,10 @@ class Teacher:
         self.plan = replace(self.plan, speed=float(speed_m_s))  # the plan checks its range first
         self.fixed_throttle = None
 
+    def target_speed_m_s(self) -> float | None:
+        """The constant target (or the profile's cap), m/s; None while a fixed throttle drives instead."""
+        return None if self.fixed_throttle is not None else self.plan.speed
+
     def _speed_profile(self, plan: SpeedPlan) -> np.ndarray:
         track = self.sim.track
         k = np.abs(track.curvature)

@@ -13,7 +13,7 @@ export const VIEWER_MESSAGE_TYPES = Object.freeze({
 
 // Binary messages: magic "DLFR" | protocol version (u8) | header length (u16, big-endian) | JSON | JPEG.
 export const FRAME_MAGIC = "DLFR";
-export const PROTOCOL_VERSION = 2;
+export const PROTOCOL_VERSION = 3;
 const PREFIX_BYTES = 7;
 
 // The car's drive modes (BRIEF.md "Modes").

@@ -87,6 +87,8 @@ car_states = model(
     model_id=opt(model_ids),
     link_ok=st.booleans(),
     stop_reason=opt(texts),
+    teacher_speed_m_s=opt(st.floats(0.0, 6.0)),
+    pipelined=st.booleans(),
 )
 
 frame_headers = model(
@@ -132,6 +134,7 @@ hellos = model(
     clock_offset_s=seconds,
     clock_rtt_s=opt(rtts),
     agent_version=st.text(max_size=64),
+    track=opt(st.text(max_size=200)),
     state=car_states,
 )
 
