@@ -31,7 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from drivelab.core.errors import AuthError, DrivelabError
 from drivelab.core.events import Event, Seconds, Seq, Text
 
-# 2: events carry `eseq` and are acknowledged (event_ack); 3: hello.track, state.teacher_speed_m_s and .pipelined
+# 2: events carry `eseq` and are acknowledged (event_ack)
+# 3: hello.track, state.teacher_speed_m_s, state.pipelined
 PROTOCOL_VERSION = 3
 FRAME_MAGIC = b"DLFR"
 _PREFIX = struct.Struct(">4sBH")  # magic, protocol version, header length
