@@ -13,8 +13,9 @@ import itertools
 import logging
 import secrets
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from drivelab.core import wire
 from drivelab.core.errors import ConflictError, DrivelabError
@@ -26,6 +27,7 @@ from server.live import LiveFrame, ViewerSink
 from server.recorder import ActiveRecording, Recorder
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 # Messages waiting for a car beyond this are dropped (heartbeats first): a car that does not read its
 # socket must not grow the server's memory.
@@ -102,6 +104,15 @@ class CarLink:
         return True
 
 
+# Listeners see what the hub sees, on the event loop, and must not block (or raise: a raising listener is logged
+# and skipped, never allowed to stop a car's frames). Server parts that follow cars (lap tracker, lap-time
+# tuner) subscribe with add_event_listener / add_frame_listener.
+EventListener = Callable[
+    [str, Event], None
+]  # (car_id, event): a car's event (new, not a resend) or a server one
+FrameListener = Callable[[str, wire.FrameHeader], None]  # (car_id, header) of each new frame
+
+
 @dataclass(frozen=True)
 class CommandResult:
     command_id: str
@@ -139,6 +150,24 @@ class CarHub:
         self._ids = itertools.count(1)
         self._prefix = secrets.token_hex(3)
         self._cars_scheduled = False
+        self._event_listeners: list[EventListener] = []
+        self._frame_listeners: list[FrameListener] = []
+
+    def add_event_listener(self, listener: EventListener) -> None:
+        """Call listener(car_id, event) for every new car event and every server-made event."""
+        self._event_listeners.append(listener)
+
+    def add_frame_listener(self, listener: FrameListener) -> None:
+        """Call listener(car_id, header) for every new (not resent) frame of a car."""
+        self._frame_listeners.append(listener)
+
+    @staticmethod
+    def _notify(listeners: Sequence[Callable[[str, T], None]], car_id: str, item: T) -> None:
+        for fn in listeners:
+            try:
+                fn(car_id, item)
+            except Exception:
+                log.exception("listener %r failed on %s of car %s", fn, type(item).__name__, car_id)
 
     async def start(self) -> None:
         self._tasks = [
@@ -237,6 +266,8 @@ class CarHub:
             link.latest = live
             for v in self.viewers:
                 v.offer_frame(live)
+            if self._frame_listeners:
+                self._notify(self._frame_listeners, link.car_id, h)
         link.ack_pending = True
         self._acks.add(link.car_id)
         self._dirty.set()
@@ -292,6 +323,8 @@ class CarHub:
     def _publish_event(self, car_id: str, event: Event) -> None:
         for v in self.viewers:
             v.offer_event(car_id, event)
+        if self._event_listeners:
+            self._notify(self._event_listeners, car_id, event)
 
     def record_event(self, car_id: str, event: Event) -> None:
         """A server-made event (an operator's command, a mark) about a car: into its session if recording,
