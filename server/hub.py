@@ -104,7 +104,7 @@ class CarLink:
         return True
 
 
-# Listeners see what the hub sees, on the event loop, and must not block (or raise: a raising listener is logged
+EventListener = Callable[[str, Event], None]  # (car_id, event): a new car event, or a server-made one
 # and skipped, never allowed to stop a car's frames). Server parts that follow cars (lap tracker, lap-time
 # tuner) subscribe with add_event_listener / add_frame_listener.
 EventListener = Callable[
