@@ -104,12 +104,10 @@ class CarLink:
         return True
 
 
+# Listeners see what the hub sees, on the event loop, and must not block (a listener that raises is logged and
+# skipped: it never stops a car's frames). Server parts that follow cars (lap tracker, lap-time tuner)
+# subscribe with add_event_listener / add_frame_listener.
 EventListener = Callable[[str, Event], None]  # (car_id, event): a new car event, or a server-made one
-# and skipped, never allowed to stop a car's frames). Server parts that follow cars (lap tracker, lap-time
-# tuner) subscribe with add_event_listener / add_frame_listener.
-EventListener = Callable[
-    [str, Event], None
-]  # (car_id, event): a car's event (new, not a resend) or a server one
 FrameListener = Callable[[str, wire.FrameHeader], None]  # (car_id, header) of each new frame
 
 
