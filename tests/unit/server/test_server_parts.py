@@ -224,3 +224,60 @@ def test_no_frame_ack_when_the_final_close_fails(tmp_path: Path) -> None:
     recorder._pool.shutdown()
     db.close()
     assert acks == []
+
+
+class _BacklogSocket:
+    """The old connection's socket at the ASGI seam: `receive()` yields its backlog of frames, and the
+    first receive lets the car's new connection take over first (the race a real server can lose)."""
+
+    def __init__(self, frames: list[bytes], take_over: Any) -> None:
+        self.frames = frames
+        self.take_over = take_over
+
+    async def receive(self) -> dict[str, Any]:
+        if self.take_over is not None:
+            await self.take_over()
+            self.take_over = None
+        if not self.frames:
+            return {"type": "websocket.disconnect", "code": 1000}
+        return {"type": "websocket.receive", "bytes": self.frames.pop(0)}
+
+
+def test_a_replaced_connection_stops_serving_before_its_backlog(tmp_path: Path) -> None:
+    """Frames the old socket still delivers after the same car reconnected are not the new boot's: they must
+    be neither recorded under it nor counted as its seqs (its own seq 1.. would be dropped as resends)."""
+    from server.budget import BudgetSettings, RateBudget
+    from server.car_socket import _serve
+
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    recorder = Recorder(db, tmp_path / "sessions", tmp_path / "trash", sync_threads=1)
+
+    async def run() -> tuple[dict[str, int], int]:
+        hub = CarHub(recorder, commit_interval_s=0.0)
+        await hub.start()
+
+        async def close(code: int, reason: str) -> None:
+            pass
+
+        old_out: asyncio.Queue[str] = asyncio.Queue()
+        link = await hub.connect(_hello("c1", "b1"), old_out, close)
+        await recorder.start("c1", link.state)
+        for seq in (1, 2):
+            hub.on_frame(link, _frame(seq))
+
+        async def take_over() -> None:
+            await hub.connect(_hello("c1", "b2"), asyncio.Queue(), close)
+
+        backlog = [wire.encode_frame(_frame(seq).header, _frame(seq).jpeg) for seq in (3, 4, 5)]
+        ws = _BacklogSocket(backlog, take_over)
+        await asyncio.wait_for(_serve(ws, hub, link, old_out, RateBudget(BudgetSettings())), 5)  # type: ignore[arg-type]
+        active = recorder.active["c1"]
+        stored = active.frames
+        await recorder.stop("c1")
+        await hub.stop()
+        return dict(link.seen), stored
+
+    seen, stored = asyncio.run(run())
+    assert "b2" not in seen  # the new boot has no frames yet: its seq 1 will be stored, not dropped
+    assert seen["b1"] == 2 and stored == 2  # nothing of the backlog was recorded
+    db.close()
