@@ -81,13 +81,21 @@ class LogLimiter:
         self._suppressed = 0
 
     def info(self, msg: str, *args: object) -> None:
+        self._emit(logging.INFO, msg, *args)
+
+    def warning(self, msg: str, *args: object) -> None:
+        self._emit(logging.WARNING, msg, *args)
+
+    def _emit(self, level: int, msg: str, *args: object) -> None:
         now = time.monotonic()
         if now - self._window >= self.period_s:
             if self._suppressed:
-                self.log.info("(%d similar lines suppressed in %.0f s)", self._suppressed, self.period_s)
+                self.log.log(
+                    level, "(%d similar lines suppressed in %.0f s)", self._suppressed, self.period_s
+                )
             self._window, self._count, self._suppressed = now, 0, 0
         if self._count < self.lines:
             self._count += 1
-            self.log.info(msg, *args)
+            self.log.log(level, msg, *args)
         else:
             self._suppressed += 1

@@ -58,10 +58,15 @@ class RefuseBeforeReading:
         if scope["type"] != "http" or not path.startswith("/api/") or path in PUBLIC_PATHS:
             await self.app(scope, receive, send)
             return
-        headers = {k.lower(): v for k, v in scope.get("headers", [])}
+        raw_headers = scope.get("headers", [])
+        headers = {
+            k.lower(): v for k, v in reversed(raw_headers)
+        }  # the first of each name, as Starlette reads
         auth = headers.get(b"authorization", b"").decode("latin-1")
         scheme, _, token = auth.partition(" ")
         try:
+            if sum(k.lower() == b"authorization" for k, _ in raw_headers) > 1:
+                raise AuthError("more than one Authorization header: send the token once")
             scope["app"].state.tokens.check_operator(token.strip() if scheme.lower() == "bearer" else None)
         except AuthError as exc:
             await _answer(send, 401, str(exc), [(b"www-authenticate", b"Bearer")])

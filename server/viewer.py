@@ -24,6 +24,7 @@ from drivelab.core.viewer import (
     decode_viewer_message,
     encode_viewer_message,
 )
+from server.budget import LogLimiter
 from server.hub import CarHub, CarNotConnected
 from server.live import LiveFrame
 
@@ -96,6 +97,7 @@ async def viewer_endpoint(ws: WebSocket) -> None:
         await ws.close(wire.CLOSE_AUTH, str(exc))
         return
     viewer = Viewer(ws)
+    refusals = LogLimiter(log)  # a buggy or hostile page sending junk cannot flood the log
     viewer.offer_cars(hub.cars_message())
     hub.viewers.add(viewer)
     sender = asyncio.create_task(viewer.run_sender())
@@ -107,7 +109,7 @@ async def viewer_endpoint(ws: WebSocket) -> None:
             try:
                 msg = decode_viewer_message(event["bytes"] if event.get("text") is None else event["text"])
             except (wire.WireError, KeyError, TypeError) as exc:
-                log.warning("viewer message refused: %s", exc)
+                refusals.warning("viewer message refused: %s", exc)
                 viewer.offer_error(str(exc) if isinstance(exc, wire.WireError) else "unreadable message")
                 continue  # a dashboard bug must not cut the operator off the e-stop
             if isinstance(msg, DriveMessage):

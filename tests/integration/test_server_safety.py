@@ -47,6 +47,12 @@ def test_rest_refuses_requests_without_a_valid_token(live_server: LiveServer) ->
             r = httpx.request(method, base + path, json=body, headers=headers)
             assert r.status_code == 401, (method, path, headers, r.status_code)
     assert httpx.get(f"{base}/api/cars", headers=live_server.headers).status_code == 200
+    # Two Authorization headers, one of them right: ambiguous (a proxy and the app could read different
+    # ones), so refused whichever comes first.
+    good = ("Authorization", f"Bearer {live_server.operator_token}")
+    for pair in ([good, ("Authorization", "Bearer wrong")], [("Authorization", "Bearer wrong"), good]):
+        r = httpx.get(f"{base}/api/cars", headers=httpx.Headers(pair))
+        assert r.status_code == 401 and "more than one" in r.json()["detail"], r.text
 
 
 def test_every_api_route_but_health_needs_the_operator_token(live_server: LiveServer) -> None:
@@ -239,6 +245,26 @@ def test_viewer_junk_then_estop_still_works(live_server: LiveServer) -> None:
             await car.wait_command("estop")
 
     asyncio.run(run())
+
+
+def test_viewer_junk_cannot_flood_the_log(live_server: LiveServer, caplog: pytest.LogCaptureFixture) -> None:
+    async def run() -> None:
+        async with connect(live_server.viewer_url(), compression=None) as viewer:
+            for i in range(300):
+                await viewer.send(f"junk {i}")
+            errors = 0
+            async with asyncio.timeout(10):
+                while errors < 8:  # the latest few refusals are answered; wait until the server read them
+                    msg = await viewer.recv()
+                    if isinstance(msg, str) and json.loads(msg)["type"] == "error":
+                        errors += 1
+                        if "junk 299" in msg:
+                            break
+
+    with caplog.at_level("WARNING", logger="server.viewer"):
+        asyncio.run(run())
+    refused = [r for r in caplog.records if "viewer message refused" in r.getMessage()]
+    assert 1 <= len(refused) <= 20, len(refused)  # server.budget.LogLimiter: 20 lines per 10 s
 
 
 def test_a_flooding_car_trips_no_other_cars_watchdog(live_server: LiveServer) -> None:
