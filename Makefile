@@ -7,21 +7,29 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 HOST ?= 127.0.0.1
 PORT ?= 8000
+# pip prints each package as it downloads and installs it (a first run takes a minute or two); PIP_FLAGS=-q
+# silences it.
+PIP_FLAGS ?=
 
 .PHONY: up test lint typecheck pytest bench-quick clean chromium postgres
 
 $(BIN)/python:
+	@echo "==> [1/3] creating $(VENV) with $(PY) and upgrading pip"
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
 
 # Install torch only where none is present, so a user's own torch build is kept.
 $(VENV)/.torch: $(BIN)/python
-	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
-	touch $@
+	@$(BIN)/python -c "import torch" 2>/dev/null || { \
+	  echo "==> [2/3] installing $(TORCH_SPEC) (the largest download of the first run)"; \
+	  $(BIN)/python -m pip install $(PIP_FLAGS) "$(TORCH_SPEC)"; }
+	@touch $@
 
 $(VENV)/.installed: pyproject.toml $(VENV)/.torch
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
-	touch $@
+	@echo "==> [3/3] installing drivelab and its dependencies into $(VENV)"
+	$(BIN)/python -m pip install $(PIP_FLAGS) -e ".[dev]"
+	@touch $@
+	@echo "==> installed; later runs start at once"
 
 up: $(VENV)/.installed
 	$(BIN)/drivelab up --host $(HOST) --port $(PORT)

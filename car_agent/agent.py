@@ -20,7 +20,9 @@ from typing import Any
 
 from car_agent import __version__
 from car_agent.backends.guard import GuardedBackend, GuardError
+from car_agent.detector import LapDetector
 from car_agent.drive import DelayConfig, DriveLoop, LoopStats, StepRecord
+from car_agent.frames import frame_header
 from car_agent.link import Link, LinkConfig
 from car_agent.pilots.modes import ModePilot, ModePilotError
 from car_agent.pilots.onnx import ModelLoadError, OnnxPilot, load_model_from_url
@@ -32,13 +34,16 @@ from drivelab.core.events import Event, EventKind, EventSource
 from drivelab.core.types import (
     CarBackend,
     Clock,
+    ConstantThrottle,
     GroundTruthEvents,
     LatencyAware,
+    Observation,
     Pilot,
     PoseSource,
     RealClock,
     Resettable,
     SpeedSettable,
+    TrackSource,
 )
 
 log = logging.getLogger(__name__)
@@ -56,7 +61,9 @@ class AgentConfig:
     backend: str  # "sim" | "donkey" | a test backend's name
     hz: float = 20.0
     mode: wire.Mode = "user"
-    throttle: float = 0.3  # the operator's constant throttle
+    throttle: float = 0.3  # the operator's constant throttle (pilot_steering; teacher at "constant")
+    max_throttle: float = 1.0  # the car's cap on |throttle| at actuation, every mode (docs/speed.md)
+    teacher_throttle: wire.TeacherThrottle = "speed_plan"  # teacher mode: its speed plan, or `throttle`
     armed_at_start: bool = False  # arm as soon as the first heartbeat arrives (the simulated car)
     heartbeat_timeout_s: float = 0.5
     stall_timeout_s: float = 0.5
@@ -72,6 +79,10 @@ class AgentConfig:
             raise ValueError(f"mode must be one of {wire.MODES}, got {self.mode!r}")
         if not -1.0 <= self.throttle <= 1.0:
             raise ValueError(f"throttle must be in [-1, 1], got {self.throttle}")
+        if not 0.0 <= self.max_throttle <= 1.0:
+            raise ValueError(f"max_throttle must be in [0, 1], got {self.max_throttle}")
+        if self.teacher_throttle not in ("speed_plan", "constant"):
+            raise ValueError(f"teacher_throttle must be speed_plan or constant: {self.teacher_throttle!r}")
         for name in ("heartbeat_timeout_s", "stall_timeout_s", "user_timeout_s"):
             value = getattr(self, name)
             if not 0.05 <= value <= 10.0:
@@ -93,6 +104,7 @@ class CarAgent:
         label_from_teacher: bool = False,
         clock: Clock | None = None,
         model_loader: Callable[[wire.LoadModel], OnnxPilot] | None = None,
+        lap_detector: LapDetector | None = None,
     ) -> None:
         self.config = config
         self.boot_id = uuid.uuid4().hex[:16]
@@ -103,6 +115,7 @@ class CarAgent:
             self.remote, teacher=teacher, label_from_teacher=label_from_teacher, mode=config.mode, pose=pose
         )
         self.pilot.throttle = config.throttle
+        self.pilot.teacher_throttle = config.teacher_throttle
         self.spool = Spool(config.spool_frames, config.spool_bytes)
         self.link = Link(
             link,
@@ -121,6 +134,8 @@ class CarAgent:
             expected_cycle_s=self._expected_cycle_s,
             on_trip=self._on_trip,
         )
+        self.guard.set_max_throttle(config.max_throttle)
+        self._tell_teacher_throttle()
         self.streamer = FrameStreamer(
             self.spool,
             on_spooled=self.link.notify_frames,
@@ -133,9 +148,11 @@ class CarAgent:
         self.recording = False
         self.session_id: str | None = None
         self._events = backend.drain_events if isinstance(backend, GroundTruthEvents) else None
+        self._outline = backend.track_outline() if isinstance(backend, TrackSource) else None
         self._model_loader = model_loader or (lambda cmd: load_model_from_url(cmd, link.server, link.token))
         self._loading = threading.Lock()
         self._arm_on_link = config.armed_at_start
+        self.lap_detector = lap_detector  # start tape on the frames -> lap events, source detector
 
     # ---- state ------------------------------------------------------------------------------------------
 
@@ -155,6 +172,9 @@ class CarAgent:
             stop_reason=None if self.guard.allowed() else (self.guard.stop_reason or "no link"),
             teacher_speed_m_s=self._teacher_speed(),
             pipelined=self.loop.delay.pipelined,
+            max_throttle=self.guard.max_throttle,
+            teacher_throttle=self.pilot.teacher_throttle if self.pilot.teacher is not None else None,
+            throttle_source=self.pilot.throttle_source(),
         )
 
     def _teacher_speed(self) -> float | None:
@@ -175,6 +195,7 @@ class CarAgent:
             clock_rtt_s=rtt,
             agent_version=__version__,
             track=self.config.track,
+            track_outline=self._outline,
             state=self.state(),
         )
 
@@ -232,6 +253,9 @@ class CarAgent:
             self.pilot.set_mode(cmd.mode)
         elif isinstance(cmd, wire.SetThrottle):
             self.pilot.throttle = cmd.throttle
+            self._tell_teacher_throttle()
+        elif isinstance(cmd, wire.SetMaxThrottle):
+            self.guard.set_max_throttle(cmd.max_throttle)
         elif isinstance(cmd, wire.SetTrim):
             self.guard.steering_trim = cmd.steering_trim
         elif isinstance(cmd, wire.SetDelay):
@@ -282,15 +306,29 @@ class CarAgent:
         delay = dataclasses.replace(self.loop.delay, **changes) if changes else None  # checks the values
         if cmd.shadow is not None:
             self.pilot.check_shadow(cmd.shadow)
+        if cmd.teacher_throttle is not None and self.pilot.teacher is None:
+            raise ModePilotError("teacher_throttle needs the simulator's teacher; this car has none")
         if cmd.teacher_speed_m_s is not None:
             # the last check and the first change: it refuses before changing anything, and what follows
             # was checked above (commands run one at a time on the link thread)
             self.set_teacher_speed(cmd.teacher_speed_m_s)
         if cmd.shadow is not None:
             self.pilot.set_shadow(cmd.shadow)
+        if cmd.teacher_throttle is not None:
+            self.pilot.teacher_throttle = cmd.teacher_throttle
+        if cmd.teacher_speed_m_s is not None or cmd.teacher_throttle is not None:
+            self._tell_teacher_throttle()
         if delay is not None:
             self.loop.delay = delay
             self._tell_teacher_latency()
+
+    def _tell_teacher_throttle(self) -> None:
+        """A teacher at "constant" steers at the operator's throttle: tell it (ConstantThrottle), so that a
+        predictive teacher plans with the throttle that is applied; at "speed_plan" it drives its plan."""
+        teacher = self.pilot.teacher
+        if isinstance(teacher, ConstantThrottle):
+            constant = self.pilot.teacher_throttle == "constant"
+            teacher.set_constant_throttle(self.pilot.throttle if constant else None)
 
     def _tell_teacher_latency(self) -> None:
         """A predictive teacher plans for the capture -> apply time; keep it in step with the delay."""
@@ -336,30 +374,30 @@ class CarAgent:
             except GuardError as exc:  # the link went away between the check and the arming
                 log.warning("not armed at start: %s", exc)
             self.link.send(wire.StateReport(state=self.state()))
-        decision = self.pilot.decision_for(record.obs.seq)
-        header = wire.FrameHeader(
-            seq=record.obs.seq,
-            capture_time=record.obs.capture_time,
-            steering=record.applied.steering,
-            throttle=record.applied.throttle,
-            pilot_steering=decision.pilot.steering if decision else record.pilot_command.steering,
-            pilot_throttle=decision.pilot.throttle if decision else record.pilot_command.throttle,
-            label=decision.label if decision else None,
-            mode=decision.mode if decision else self.pilot.mode,
-            compute_ms=min(record.compute_s * 1e3, 600_000.0),
-            latency_ms=min(max(record.latency_s * 1e3, 0.0), 600_000.0),
-            speed=_finite_or_none(record.obs.speed),
-            battery_v=_finite_or_none(record.obs.battery_v, 0.0),
-            pose=decision.pose if decision else None,
-        )
+        header = frame_header(record, self.pilot.decision_for(record.obs.seq), self.pilot.mode)
         self.streamer.offer(OutgoingFrame(record.obs.image, header))
         self._forward_events()
+        self._detect_lap(record.obs)
 
     def _forward_events(self) -> None:
         if self._events is None:
             return
         for ev in self._events():  # the backend's ground truth: numbered and kept by the link until acked
             self.link.send_event(ev)
+
+    def _detect_lap(self, obs: Observation) -> None:
+        """Give the frame to the start-line detector; a crossing becomes a lap event (source detector)."""
+        lap = self.lap_detector.update(obs.image, obs.capture_time, obs.seq) if self.lap_detector else None
+        if lap is not None:
+            self.send_event(
+                EventKind.LAP,
+                EventSource.DETECTOR,
+                time=lap.time,
+                seq=lap.seq,
+                lap=lap.lap,
+                lap_time_s=lap.lap_time_s,
+                data={"speed_m_s": round(lap.speed_m_s, 3)},
+            )
 
     # ---- lifecycle --------------------------------------------------------------------------------------
 
@@ -382,10 +420,3 @@ class CarAgent:
     @property
     def delay(self) -> DelayConfig:
         return self.loop.delay
-
-
-def _finite_or_none(x: float | None, lo: float = -100.0, hi: float = 100.0) -> float | None:
-    """x when a number in [lo, hi] (the header's range), else None: a wild sensor never stops a frame."""
-    if x is None or not (lo <= x <= hi):
-        return None
-    return float(x)

@@ -47,7 +47,16 @@ def add_commands(subparsers: Any) -> None:
         "--mode", choices=MODES, default=None, help="start mode (default: teacher for sim, else user)"
     )
     p.add_argument(
-        "--throttle", type=float, default=0.3, help="operator's constant throttle (pilot_steering)"
+        "--throttle",
+        type=float,
+        default=0.3,
+        help="operator's constant throttle (pilot_steering, and teacher mode at --teacher-throttle constant)",
+    )
+    p.add_argument(
+        "--max-throttle",
+        type=float,
+        default=1.0,
+        help="the car's cap on |throttle| at actuation, in every mode (default 1.0; docs/speed.md)",
     )
     arm = p.add_mutually_exclusive_group()
     arm.add_argument(
@@ -82,11 +91,38 @@ def add_commands(subparsers: Any) -> None:
     sim.add_argument(
         "--speed", default="fast", help="teacher speed plan: a regime name or m/s (default fast)"
     )
+    sim.add_argument(
+        "--teacher-throttle",
+        choices=["speed_plan", "constant"],
+        default="speed_plan",
+        help="teacher mode's throttle: its speed plan (--speed), or the constant --throttle (the paper's "
+        "setup, where lap times drift as the battery drains); default speed_plan",
+    )
+    sim.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="run the simulated world up to K times faster than the wall clock (tests, demos; default 1). "
+        "Heartbeats and the watchdog stay on wall time",
+    )
     donkey = p.add_argument_group("Donkey car (--backend donkey)")
     donkey.add_argument(
         "--donkey-config",
         default="donkey.toml",
         help="calibration and camera settings TOML (default donkey.toml)",
+    )
+    laps = p.add_argument_group("start-line detector (docs/lap-detector.md)")
+    laps.add_argument(
+        "--lap-detector",
+        action="store_true",
+        help="find the coloured start tape in the camera frames and send lap events (source detector)",
+    )
+    laps.add_argument(
+        "--lap-detector-config",
+        default=None,
+        metavar="FILE",
+        help="detector settings TOML: tape colour, image region, row calibration (implies --lap-detector; "
+        "default: the simulated car's camera)",
     )
     p.add_argument("--json", action="store_true", help="print the drive-loop figures as JSON at exit")
     p.set_defaults(func=run_car)
@@ -111,6 +147,14 @@ def run_car(args: argparse.Namespace) -> int:
         print(f"drivelab car: {exc}", file=sys.stderr)
         return 2
     is_sim = args.backend == "sim"
+    try:
+        lap_detector = _lap_detector(args, is_sim)
+    except ValueError as exc:  # DetectorError: the file and the field
+        print(f"drivelab car: lap detector: {exc}", file=sys.stderr)
+        return 2
+    if not is_sim and args.time_scale != 1.0:
+        print("drivelab car: --time-scale is for the simulated car only", file=sys.stderr)
+        return 2
     teacher: Pilot | None = None
     clock: Clock | None = None
     backend: CarBackend
@@ -120,7 +164,12 @@ def run_car(args: argparse.Namespace) -> int:
 
             try:
                 args.track = args.track or "tartu17"
-                car = make_sim(SimConfig(track=args.track, seed=args.seed), realtime=True, speed=args.speed)
+                car = make_sim(
+                    SimConfig(track=args.track, seed=args.seed),
+                    realtime=True,
+                    speed=args.speed,
+                    time_scale=args.time_scale,
+                )
             except (SimError, ValueError) as exc:
                 print(f"drivelab car: simulator: {exc}", file=sys.stderr)
                 return 2
@@ -141,6 +190,8 @@ def run_car(args: argparse.Namespace) -> int:
             # a pilot mode needs the model: start in user mode, load --model, then switch (below)
             mode="user" if mode in ("pilot_steering", "pilot") else mode,
             throttle=args.throttle,
+            max_throttle=args.max_throttle,
+            teacher_throttle=args.teacher_throttle,
             armed_at_start=is_sim if args.arm is None else args.arm,
             heartbeat_timeout_s=args.heartbeat_timeout,
             jpeg_quality=args.jpeg_quality,
@@ -155,6 +206,7 @@ def run_car(args: argparse.Namespace) -> int:
             teacher=teacher,
             label_from_teacher=is_sim,
             clock=clock,
+            lap_detector=lap_detector,
         )
         if args.model:
             agent.pilot.swap_model(load_model_dir(args.model))
@@ -182,3 +234,19 @@ def run_car(args: argparse.Namespace) -> int:
     else:
         log.info("drive loop: %s", summary)
     return 0
+
+
+def _lap_detector(args: argparse.Namespace, is_sim: bool) -> Any:
+    """The start-line detector asked for by --lap-detector / --lap-detector-config, or None."""
+    if not (args.lap_detector or args.lap_detector_config):
+        return None
+    from car_agent.detector import LapDetector, LapDetectorConfig, load_detector_config
+
+    if args.lap_detector_config:
+        return LapDetector(load_detector_config(args.lap_detector_config))
+    if not is_sim:
+        log.warning(
+            "lap detector without --lap-detector-config: using the simulated camera's colour and row "
+            "calibration; calibrate it for this car (docs/lap-detector.md)"
+        )
+    return LapDetector(LapDetectorConfig())

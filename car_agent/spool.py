@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from car_agent.frames import FrameEncodeError, encode_jpeg
 from drivelab.core import wire
 from drivelab.core.errors import DrivelabError
 
@@ -187,11 +188,11 @@ class FrameStreamer:
 
     def encode(self, frame: OutgoingFrame) -> bytes:
         """The binary wire message of one frame."""
-        bgr = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
-            raise SpoolError(f"JPEG encoding failed for frame {frame.header.seq}")
-        return wire.encode_frame(frame.header, buf.tobytes())
+        try:
+            jpeg = encode_jpeg(frame.image, self.jpeg_quality)
+        except FrameEncodeError:
+            raise SpoolError(f"JPEG encoding failed for frame {frame.header.seq}") from None
+        return wire.encode_frame(frame.header, jpeg)
 
     def _run(self) -> None:
         while True:

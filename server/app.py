@@ -14,16 +14,21 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from drivelab.core.errors import DrivelabError
-from server.api.routes import cars, health, jobs, sessions
+from server.adoption import adopt_all, log_report
+from server.api.routes import adoption, cars, health, jobs, laps, sessions, tracks, tuning
 from server.auth import TokenStore, is_weak
 from server.car_socket import car_endpoint
+from server.commands import CommandLog
 from server.db import Database
+from server.frame_times import FrameTimes
 from server.hub import CarHub
 from server.jobs import JobManager
+from server.lap_tracker import LapTracker
 from server.recorder import Recorder
 from server.request_limits import RefuseBeforeReading
 from server.sessions_store import SessionReaders
 from server.settings import ServerSettings
+from server.tuner import LapTimeTuner
 from server.viewer import viewer_endpoint
 
 log = logging.getLogger(__name__)
@@ -103,22 +108,33 @@ def create_app(settings: ServerSettings) -> FastAPI:
             concurrency=settings.job_concurrency,
             threads=settings.job_threads,
             cancel_grace_s=settings.job_cancel_grace_s,
+            data_dir=settings.data_dir.resolve(),
         )
+        # Session folders without a row (headless recordings, a lost database): registered before any car
+        # connects; folders that are not sessions are logged and left alone (server/adoption.py).
+        log_report(adopt_all(db, settings.sessions_dir))
         app.state.settings = settings
         app.state.tokens = tokens
         app.state.db = db
         app.state.recorder = recorder
         app.state.hub = hub
+        app.state.laps = LapTracker(hub)  # follows the cars through the hub's listeners
+        app.state.frame_times = FrameTimes()
+        app.state.tuner = tuner = LapTimeTuner(hub)  # target lap times, through the hub's listeners
         app.state.readers = readers
         app.state.jobs = job_manager
+        app.state.commands = commands = CommandLog(settings.commands_kept_per_car)
         job_manager.start()
         await hub.start()
+        await tuner.start()
         # Everything built so far (modules, app, ORM) lives as long as the process: keep it out of the
         # cyclic GC's full collections, which otherwise scan ~100k objects and stall every car for ~30 ms.
         gc.freeze()
         try:
             yield
         finally:
+            await tuner.stop()
+            commands.close()
             await hub.stop()
             await asyncio.to_thread(job_manager.close)  # waits up to the cancel grace per job
             recorder.close()
@@ -138,7 +154,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.add_middleware(RefuseBeforeReading)  # outermost: auth and body size before anything reads a body
     app.include_router(health.router)
     app.include_router(cars.router)
+    app.include_router(tracks.router)
+    app.include_router(adoption.router)  # POST /api/sessions/adopt, before /api/sessions/{id} routes
     app.include_router(sessions.router)
+    app.include_router(laps.router)
+    app.include_router(tuning.router)
     app.include_router(jobs.router)
     app.add_api_websocket_route("/ws/car", car_endpoint)
     app.add_api_websocket_route("/ws/viewer", viewer_endpoint)

@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -53,6 +55,25 @@ def _dashboard_url(settings: Any, token: str) -> str:
     return f"http://{host}:{settings.port}/#token={token}"
 
 
+def port_problem(host: str, port: int) -> str | None:
+    """None when the server could listen on (host, port) now; otherwise why not, naming the port and how to
+    pick another. Checked before anything is printed, so a busy port never shows a dashboard URL."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT is no conflict
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (
+                    f"port {port} on {host} is already in use (another drivelab server or `make up`?). "
+                    f"Pick another port: --port {port + 1} (or `make up PORT={port + 1}`), or stop the "
+                    f"program listening on it (`ss -ltnp 'sport = :{port}'` shows which)"
+                )
+            return f"cannot listen on {host}:{port}: {exc.strerror or exc}"
+    return None
+
+
 def _prepare(settings: Any) -> Any:
     """Open the token store, check the bind, and print how to reach the dashboard."""
     from server.app import check_exposure
@@ -74,6 +95,9 @@ def run_server(args: argparse.Namespace) -> int:
     from server.runner import serve
 
     settings = _settings(args)
+    if problem := port_problem(settings.host, settings.port):
+        print(f"drivelab server: {problem}", file=sys.stderr)
+        return 2
     try:
         _prepare(settings)
     except UnsafeExposureError as exc:
@@ -165,6 +189,9 @@ def run_up(args: argparse.Namespace) -> int:
     from server.runner import uvicorn_config
 
     settings = _settings(args)
+    if problem := port_problem(settings.host, settings.port):
+        print(f"drivelab up: {problem}", file=sys.stderr)
+        return 2
     try:
         tokens = _prepare(settings)
     except UnsafeExposureError as exc:

@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
-from sqlalchemy import Float, Integer, String, Text, bindparam, create_engine, event, select, update
+from sqlalchemy import (
+    Boolean,
+    Float,
+    Integer,
+    String,
+    Text,
+    bindparam,
+    create_engine,
+    event,
+    inspect,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+log = logging.getLogger(__name__)
 
 RECORDING = "recording"
 INTERRUPTED = "interrupted"  # its car has been gone a while: closed, and resumed if the car comes back
@@ -33,6 +49,14 @@ class SessionRow(Base):
     model_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
     throttle: Mapped[float | None] = mapped_column(Float, nullable=True)
     artificial_delay_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
+    teacher_speed_m_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    pipelined: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    track: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    # The operator's metadata, mirrored from session.json (the durable truth) for queries.
+    name: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    notes: Mapped[str] = mapped_column(Text, default="", server_default="")
+    tags: Mapped[str] = mapped_column(Text, default="", server_default="")  # ",slow,lamp-b," (encode_tags)
+    speed_label: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
     frame_count: Mapped[int] = mapped_column(Integer, default=0)
     first_capture_time: Mapped[float | None] = mapped_column(Float, nullable=True)
     last_capture_time: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -42,11 +66,26 @@ class SessionRow(Base):
     path: Mapped[str] = mapped_column(String(1024))
 
     @property
+    def tag_list(self) -> list[str]:
+        return decode_tags(self.tags)
+
+    @property
     def duration_s(self) -> float:
         """Capture-clock span of the recorded frames (0 with fewer than two)."""
         if self.first_capture_time is None or self.last_capture_time is None:
             return 0.0
         return self.last_capture_time - self.first_capture_time
+
+
+def encode_tags(tags: Iterable[str]) -> str:
+    """Tags as the `tags` column holds them: ",a,b," (a tag never holds a comma), "" for none, so that
+    one tag is matched exactly with a LIKE on ",tag,"."""
+    tags = list(tags)
+    return f",{','.join(tags)}," if tags else ""
+
+
+def decode_tags(column: str | None) -> list[str]:
+    return [t for t in (column or "").split(",") if t]
 
 
 class JobRow(Base):
@@ -85,7 +124,41 @@ def make_engine(url: str) -> Engine:
     else:
         engine = create_engine(url, pool_pre_ping=True)
     Base.metadata.create_all(engine)
+    add_missing_columns(engine)
     return engine
+
+
+def add_missing_columns(engine: Engine) -> list[str]:
+    """Bring a database made by an older drivelab up to the tables above: every column the tables declare
+    but the database lacks is added (ALTER TABLE ... ADD COLUMN), nullable or with its server default.
+    create_all() makes missing tables only. Returns "table.column" of each column added."""
+    added = []
+    with engine.begin() as conn:
+        inspector = inspect(conn)
+        for table in Base.metadata.sorted_tables:
+            have = {c["name"] for c in inspector.get_columns(table.name)}
+            for column in table.columns:
+                if column.name in have:
+                    continue
+                if not column.nullable and column.server_default is None:
+                    raise RuntimeError(  # a programming error in this module, not a user's problem
+                        f"{table.name}.{column.name}: a new NOT NULL column needs a server_default"
+                    )
+                ddl = (
+                    f"ALTER TABLE {table.name} ADD COLUMN {column.name} {column.type.compile(engine.dialect)}"
+                )
+                if column.server_default is not None:
+                    default = column.server_default.arg  # type: ignore[attr-defined]
+                    ddl += f" DEFAULT '{default}'" if isinstance(default, str) else f" DEFAULT {default}"
+                if not column.nullable:
+                    ddl += " NOT NULL"
+                conn.execute(text(ddl))
+                added.append(f"{table.name}.{column.name}")
+        for index in (i for t in Base.metadata.sorted_tables for i in t.indexes):
+            index.create(conn, checkfirst=True)  # indexes of columns just added
+    if added:
+        log.info("database upgraded: added columns %s", ", ".join(added))
+    return added
 
 
 class Database:
@@ -114,11 +187,26 @@ class Database:
         with self.session() as s:
             return s.get(SessionRow, session_id)
 
-    def list_sessions(self, *, car_id: str | None = None, include_deleted: bool = False) -> list[SessionRow]:
+    def list_sessions(
+        self,
+        *,
+        car_id: str | None = None,
+        include_deleted: bool = False,
+        tags: Iterable[str] = (),
+        speed_label: str | None = None,
+        statuses: Iterable[str] | None = None,
+    ) -> list[SessionRow]:
+        """Sessions newest first: of one car, with all `tags`, of one speed label, in `statuses`."""
         with self.session() as s:
             q = select(SessionRow).order_by(SessionRow.started_at.desc())
             if car_id is not None:
                 q = q.where(SessionRow.car_id == car_id)
+            for tag in tags:
+                q = q.where(SessionRow.tags.contains(f",{tag},", autoescape=True))
+            if speed_label is not None:
+                q = q.where(SessionRow.speed_label == speed_label)
+            if statuses is not None:
+                q = q.where(SessionRow.status.in_(tuple(statuses)))
             if not include_deleted:
                 q = q.where(SessionRow.status != DELETED)
             return list(s.scalars(q))
@@ -134,6 +222,16 @@ class Database:
     def sessions_with_status(self, status: str) -> list[SessionRow]:
         with self.session() as s:
             return list(s.scalars(select(SessionRow).where(SessionRow.status == status)))
+
+    def update_session(self, session_id: str, **fields: object) -> SessionRow | None:
+        """Set columns of one session (e.g. the metadata mirrored from session.json); None when unknown."""
+        with self.session() as s:
+            row = s.get(SessionRow, session_id)
+            if row is None:
+                return None
+            for k, v in fields.items():
+                setattr(row, k, v)
+            return row
 
     def remove_session(self, session_id: str) -> None:
         """Forget a session for good (after its files were purged)."""

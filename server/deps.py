@@ -12,6 +12,7 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.auth import AuthError, TokenStore
+from server.commands import CommandLog
 from server.db import Database
 from server.hub import CarHub
 from server.jobs import JobManager
@@ -52,4 +53,5 @@ RecorderDep = Annotated[Recorder, Depends(_app_state("recorder"))]
 TokensDep = Annotated[TokenStore, Depends(_app_state("tokens"))]
 ReadersDep = Annotated[SessionReaders, Depends(_app_state("readers"))]
 JobsDep = Annotated[JobManager, Depends(_app_state("jobs"))]
+CommandsDep = Annotated[CommandLog, Depends(_app_state("commands"))]
 Operator = [Depends(require_operator)]

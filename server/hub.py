@@ -21,7 +21,7 @@ from drivelab.core import wire
 from drivelab.core.errors import ConflictError, DrivelabError
 from drivelab.core.events import CAR_EVENT_KINDS, CAR_EVENT_SOURCES, Event, EventKind, EventSource
 from drivelab.core.recording import RecordingError
-from drivelab.core.viewer import CarsMessage, encode_viewer_message
+from drivelab.core.viewer import CarsMessage, TargetPublic, encode_viewer_message
 from server.budget import LogLimiter
 from server.live import LiveFrame, ViewerSink
 from server.recorder import ActiveRecording, Recorder
@@ -45,6 +45,7 @@ COMMAND_EVENTS: dict[str, EventKind] = {
     "set_trim": EventKind.TRIM,
     "set_delay": EventKind.DELAY,
     "set_pilot_options": EventKind.PILOT_OPTIONS,
+    "set_max_throttle": EventKind.THROTTLE,  # data {"max_throttle": ...} tells it from set_throttle
     "estop": EventKind.ESTOP,
     "arm": EventKind.ARM,
 }
@@ -72,6 +73,7 @@ class CarLink:
     car_id: str
     backend: str = ""
     track: str | None = None
+    track_outline: wire.TrackOutline | None = None  # from the hello, when the car's backend knows its track
     boot_id: str = ""
     connected: bool = False
     state: wire.CarState | None = None
@@ -82,6 +84,7 @@ class CarLink:
     fps: float = 0.0
     latency_ms: float | None = None
     latest: LiveFrame | None = None
+    target: TargetPublic | None = None  # the lap-time tuner's view of this car (server/tuner.py writes it)
     seen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest seq received
     eseen: dict[str, int] = field(default_factory=dict)  # boot_id -> highest event eseq received
     ack_pending: bool = False
@@ -204,6 +207,7 @@ class CarHub:
             self.cars[hello.car_id] = link
         link.backend = hello.backend
         link.track = hello.track
+        link.track_outline = hello.track_outline
         link.boot_id = hello.boot_id
         link.state = hello.state
         link.model_id = hello.model_id
@@ -359,31 +363,54 @@ class CarHub:
     def _new_command_id(self) -> str:
         return f"c{self._prefix}-{next(self._ids)}"
 
-    def post_command(self, car_id: str, command: wire.AnyCommand) -> tuple[str, asyncio.Future[wire.Ack]]:
-        """Queue a command for the car; returns its id and a future resolved by the car's ack."""
+    def post_command(
+        self,
+        car_id: str,
+        command: wire.AnyCommand,
+        *,
+        source: EventSource = EventSource.OPERATOR,
+        detail: str = "",
+    ) -> tuple[str, asyncio.Future[wire.Ack]]:
+        """Queue a command for the car; returns its id and a future resolved by the car's ack.
+
+        `source` and `detail` go into the session event it becomes once acked (COMMAND_EVENTS): the
+        operator's by default, `server` (with the reason) for the server's own, e.g. the lap-time tuner's."""
         link = self.cars.get(car_id)
         if link is None or not link.connected:
             raise CarNotConnected(f"car {car_id} is not connected")
         cid = self._new_command_id()
         fut: asyncio.Future[wire.Ack] = asyncio.get_running_loop().create_future()
         link.pending[cid] = fut
-        fut.add_done_callback(lambda f: self._command_done(car_id, command, f))
+        fut.add_done_callback(lambda f: self._command_done(car_id, command, f, source, detail))
         link.send(wire.encode_server_message(wire.CommandMessage(id=cid, command=command)))
         return cid, fut
 
-    def _command_done(self, car_id: str, command: wire.AnyCommand, fut: asyncio.Future[wire.Ack]) -> None:
-        """An operator command the car carried out becomes an event of its session (COMMAND_EVENTS)."""
+    def _command_done(
+        self,
+        car_id: str,
+        command: wire.AnyCommand,
+        fut: asyncio.Future[wire.Ack],
+        source: EventSource = EventSource.OPERATOR,
+        detail: str = "",
+    ) -> None:
+        """A command the car carried out becomes an event of its session (COMMAND_EVENTS)."""
         kind = COMMAND_EVENTS.get(command.kind)
         if kind is None or fut.cancelled() or not fut.result().ok:
             return
         data = command.model_dump(mode="json", exclude={"kind"}, exclude_none=True)
-        self.record_event(car_id, Event(kind=kind, source=EventSource.OPERATOR, data=data))
+        self.record_event(car_id, Event(kind=kind, source=source, data=data, detail=detail[:1000]))
 
     async def command(
-        self, car_id: str, command: wire.AnyCommand, timeout_s: float | None = None
+        self,
+        car_id: str,
+        command: wire.AnyCommand,
+        timeout_s: float | None = None,
+        *,
+        source: EventSource = EventSource.OPERATOR,
+        detail: str = "",
     ) -> CommandResult:
-        """Send a command and wait for the car's ack (up to command_timeout_s)."""
-        cid, fut = self.post_command(car_id, command)
+        """Send a command and wait for the car's ack (up to command_timeout_s); see post_command."""
+        cid, fut = self.post_command(car_id, command, source=source, detail=detail)
         try:
             ack = await asyncio.wait_for(asyncio.shield(fut), timeout_s or self.command_timeout_s)
         except TimeoutError:

@@ -1,9 +1,13 @@
-"""Background training jobs: a FIFO queue of `drivelab train` subprocesses, N at a time (default one).
+"""Background jobs: a FIFO queue of subprocesses, N at a time (default one), of two kinds.
 
-Each job runs as its own process group (`start_new_session`), so cancel terminates the trainer and any
-child it started; a waiter thread per running job records the outcome in the jobs table. The server
-never imports the trainer: progress comes from the trainer's `--progress-jsonl` file and the result
-from the run folder, checked with `drivelab.core.artifact.read_artifact` (standard library only).
+- `train`: `drivelab train` on recorded sessions (server/training_job.py); the result is the run folder,
+  checked with `drivelab.core.artifact.read_artifact` (standard library only).
+- `record`: `drivelab sim record` into a new session of this server (server/recording_job.py); the session
+  is registered (server/adoption.py) when the process ends and its folder is there, whatever the outcome.
+
+Each job runs as its own process group (`start_new_session`), so cancel terminates it and any child it
+started; a waiter thread per running job records the outcome in the jobs table. The server never imports
+the trainer or the simulator: progress comes from each command's `--progress-jsonl` file.
 
 Exceptions:
     JobError
@@ -29,8 +33,11 @@ from typing import Any
 
 from drivelab.core.artifact import ArtifactError, read_artifact
 from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
+from server.adoption import AdoptionError, AlreadyRegistered, register_session
 from server.db import Database, JobRow
-from server.models import JobLog, JobPublic, JobResult, TrainJobCreate
+from server.models import JobLog, JobPublic, JobResult, RecordJobCreate, RecordJobResult, TrainJobCreate
+from server.recorder import new_session_id
+from server.recording_job import read_record_progress, record_argv, record_result
 from server.training_job import (
     PROGRESS_FILE,
     STDERR_FILE,
@@ -44,6 +51,7 @@ from server.training_job import (
 log = logging.getLogger(__name__)
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = "queued", "running", "succeeded", "failed", "cancelled"
+TRAIN, RECORD = "train", "record"  # job kinds
 RESTARTED = "server restarted while the job was running"
 STOPPED = "server stopped while the job was running"
 
@@ -72,10 +80,12 @@ class JobManager:
         concurrency: int = 1,
         threads: int | None = None,
         cancel_grace_s: float = 5.0,
+        data_dir: Path | None = None,
     ) -> None:
         self.db = db
         self.runs_dir = runs_dir
         self.jobs_dir = jobs_dir
+        self.data_dir = data_dir or runs_dir.parent  # record jobs write into <data dir>/sessions/
         self.concurrency = concurrency
         self.threads = threads
         self.cancel_grace_s = cancel_grace_s
@@ -98,15 +108,26 @@ class JobManager:
 
     def submit(self, params: TrainJobCreate, session_paths: list[str]) -> JobRow:
         """Queue a training run on these session folders; it starts when a slot is free."""
-        job_id = f"job-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+        job_id = _job_id()
+        stored = {"request": params.model_dump(mode="json"), "session_paths": session_paths}
+        return self._queue_job(job_id, params.kind, stored, str(self.runs_dir / job_id))
+
+    def submit_record(self, params: RecordJobCreate, model_dir: str | None = None) -> JobRow:
+        """Queue a headless recording into a new session (its id chosen now; the job's run_dir is its
+        folder); `model_dir` is the artifact that drives in the pilot modes."""
+        session_id = new_session_id()
+        stored = {"request": params.model_dump(mode="json"), "session_id": session_id, "model_dir": model_dir}
+        return self._queue_job(_job_id(), params.kind, stored, str(self.data_dir / "sessions" / session_id))
+
+    def _queue_job(self, job_id: str, kind: str, stored: dict[str, Any], run_dir: str) -> JobRow:
         row = JobRow(
             id=job_id,
-            kind=params.kind,
+            kind=kind,
             status=QUEUED,
-            params=json.dumps({"request": params.model_dump(mode="json"), "session_paths": session_paths}),
+            params=json.dumps(stored),
             created_at=time.time(),
             job_dir=str(self.jobs_dir / job_id),
-            run_dir=str(self.runs_dir / job_id),
+            run_dir=run_dir,
         )
         Path(row.job_dir).mkdir(parents=True)
         self.db.add_job(row)
@@ -157,24 +178,33 @@ class JobManager:
     def public(self, row: JobRow) -> JobPublic:
         """The REST view of a job: its state, progress from the JSONL file, result or error."""
         stored = json.loads(row.params)
-        state = read_progress(Path(row.job_dir) / PROGRESS_FILE, queued=row.status == QUEUED)
+        progress_path, queued = Path(row.job_dir) / PROGRESS_FILE, row.status == QUEUED
         with self._lock:
             position = self._queue.index(row.id) if row.id in self._queue else None
-        result = None
-        if row.status == SUCCEEDED and row.model_id is not None:
-            result = JobResult(
-                run_dir=row.run_dir, model_id=row.model_id, metrics=json.loads(row.metrics or "{}")
-            )
+        params: TrainJobCreate | RecordJobCreate
+        result: JobResult | RecordJobResult | None = None
+        if row.kind == RECORD:
+            params = RecordJobCreate.model_validate(stored["request"])
+            progress: Any = read_record_progress(progress_path, queued=queued).progress
+            if row.status == SUCCEEDED and row.metrics is not None:
+                result = RecordJobResult.model_validate_json(row.metrics)
+        else:
+            params = TrainJobCreate.model_validate(stored["request"])
+            progress = read_progress(progress_path, queued=queued).progress
+            if row.status == SUCCEEDED and row.model_id is not None:
+                result = JobResult(
+                    run_dir=row.run_dir, model_id=row.model_id, metrics=json.loads(row.metrics or "{}")
+                )
         return JobPublic(
             job_id=row.id,
             kind=row.kind,  # type: ignore[arg-type]
             status=row.status,  # type: ignore[arg-type]
-            params=TrainJobCreate.model_validate(stored["request"]),
+            params=params,
             created_at=row.created_at,
             started_at=row.started_at,
             finished_at=row.finished_at,
             queue_position=position,
-            progress=state.progress,
+            progress=progress,
             result=result,
             error=row.error,
             exit_code=row.exit_code,
@@ -206,20 +236,25 @@ class JobManager:
         while not self._closing and self._queue and len(self._procs) < self.concurrency:
             self._spawn(self._queue.popleft())
 
+    def _argv(self, row: JobRow) -> list[str]:
+        """The job's command line, from its stored request."""
+        stored = json.loads(row.params)
+        progress = Path(row.job_dir) / PROGRESS_FILE
+        if row.kind == RECORD:
+            request = RecordJobCreate.model_validate(stored["request"])
+            return record_argv(
+                request, self.data_dir, stored["session_id"], progress, model_dir=stored["model_dir"]
+            )
+        params = TrainJobCreate.model_validate(stored["request"])
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        return train_argv(
+            params, stored["session_paths"], self.runs_dir, row.id, progress, threads=self.threads
+        )
+
     def _spawn(self, job_id: str) -> None:
         row = self._row(job_id)
         job_dir = Path(row.job_dir)
-        stored = json.loads(row.params)
-        params = TrainJobCreate.model_validate(stored["request"])
-        argv = train_argv(
-            params,
-            stored["session_paths"],
-            self.runs_dir,
-            job_id,
-            job_dir / PROGRESS_FILE,
-            threads=self.threads,
-        )
-        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        argv = self._argv(row)
         try:
             with open(job_dir / STDOUT_FILE, "wb") as out, open(job_dir / STDERR_FILE, "wb") as err:
                 proc = subprocess.Popen(
@@ -231,9 +266,7 @@ class JobManager:
                     start_new_session=True,  # its own process group: cancel reaches the whole job
                 )
         except OSError as exc:
-            self._set(
-                job_id, status=FAILED, error=f"could not start the trainer: {exc}", finished_at=time.time()
-            )
+            self._set(job_id, status=FAILED, error=f"could not start the job: {exc}", finished_at=time.time())
             return
         self._procs[job_id] = proc
         self._set(job_id, status=RUNNING, started_at=time.time(), pid=proc.pid)
@@ -261,6 +294,9 @@ class JobManager:
         now = time.time()
         with self._lock:
             cancelled, closing = job_id in self._cancelling, self._closing
+        if row.kind == RECORD:
+            self._record_job_outcome(row, rc, cancelled=cancelled, closing=closing)
+            return
         if cancelled:
             self._set(
                 job_id, status=CANCELLED, error="cancelled by the operator", exit_code=rc, finished_at=now
@@ -293,6 +329,56 @@ class JobManager:
                 error = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
             self._set(job_id, status=FAILED, error=error, exit_code=rc, finished_at=now)
         log.info("job %s finished with exit code %d", job_id, rc)
+
+    def _record_job_outcome(self, row: JobRow, rc: int, *, cancelled: bool, closing: bool) -> None:
+        """A record job's end: its session registered when its folder is there (a cancelled or cut-short
+        recording keeps the frames it has: they are durable and valid), then the job's status."""
+        now, folder = time.time(), Path(row.run_dir)
+        session: str | None = None
+        if folder.is_dir():
+            try:
+                session = register_session(self.db, folder).id
+            except AlreadyRegistered:
+                session = folder.name
+            except AdoptionError as exc:
+                self._set(
+                    row.id,
+                    status=FAILED,
+                    error=f"session not registered: {exc}",
+                    exit_code=rc,
+                    finished_at=now,
+                )
+                return
+        kept = f"; the frames recorded so far are session {session}" if session else ""
+        state = read_record_progress(Path(row.job_dir) / PROGRESS_FILE)
+        if cancelled:
+            self._set(
+                row.id,
+                status=CANCELLED,
+                error=f"cancelled by the operator{kept}",
+                exit_code=rc,
+                finished_at=now,
+            )
+        elif rc == 0 and session is not None:
+            try:
+                result = record_result(Path(row.job_dir) / STDOUT_FILE)
+            except ValueError as exc:
+                self._set(row.id, status=FAILED, error=str(exc), exit_code=rc, finished_at=now)
+                return
+            self._set(
+                row.id, status=SUCCEEDED, metrics=result.model_dump_json(), exit_code=rc, finished_at=now
+            )
+        else:
+            stderr, _ = tail_text(Path(row.job_dir) / STDERR_FILE, 16 * 1024)
+            error = STOPPED if closing else state.error or last_error_line(stderr)
+            if error is None:
+                error = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+            self._set(row.id, status=FAILED, error=f"{error}{kept}", exit_code=rc, finished_at=now)
+        log.info("job %s (record) finished with exit code %d", row.id, rc)
+
+
+def _job_id() -> str:
+    return f"job-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
 
 
 def _json_safe(value: Any) -> Any:

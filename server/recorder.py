@@ -23,8 +23,9 @@ from pathlib import Path
 from drivelab.core import recording as rec
 from drivelab.core.errors import ConflictError, DrivelabError, NotFoundError
 from drivelab.core.events import Event
+from drivelab.core.recording import SessionLabels
 from drivelab.core.wire import CarState, FrameHeader, InvalidValue
-from server.db import DELETED, INTERRUPTED, RECORDING, STOPPED, Database, SessionRow
+from server.db import DELETED, INTERRUPTED, RECORDING, STOPPED, Database, SessionRow, encode_tags
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,23 @@ def _sync_all(batch: list[ActiveRecording]) -> list[int | BaseException]:
         except (OSError, rec.RecordingError) as exc:
             out.append(exc)
     return out
+
+
+def row_fields(meta: rec.SessionMeta) -> dict[str, object]:
+    """The SessionRow columns that mirror session.json: settings in force and the operator's metadata."""
+    return {
+        "mode": meta.mode,
+        "model_id": meta.model_id,
+        "throttle": meta.throttle,
+        "artificial_delay_ms": meta.artificial_delay_ms,
+        "teacher_speed_m_s": meta.teacher_speed_m_s,
+        "pipelined": meta.pipelined,
+        "track": meta.track,
+        "name": meta.name,
+        "notes": meta.notes,
+        "tags": encode_tags(meta.tags),
+        "speed_label": meta.speed_label,
+    }
 
 
 def new_session_id() -> str:
@@ -119,9 +137,23 @@ class Recorder:
     def _car_lock(self, car_id: str) -> asyncio.Lock:
         return self._car_locks.setdefault(car_id, asyncio.Lock())
 
-    async def start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+    def car_lock(self, car_id: str) -> asyncio.Lock:
+        """The car's lock: adoption takes it, so it never registers a folder whose start is creating it."""
+        return self._car_lock(car_id)
+
+    async def start(
+        self,
+        car_id: str,
+        state: CarState | None,
+        *,
+        source: str = "live",
+        track: str | None = None,
+        labels: SessionLabels | None = None,
+    ) -> SessionRow:
+        """Open a new session of the car with the settings in `state` (and the car's `track`) in force and
+        the operator's `labels`; raises AlreadyRecording."""
         async with self._car_lock(car_id):
-            return await self._start(car_id, state, source=source)
+            return await self._start(car_id, state, source=source, track=track, labels=labels)
 
     async def resume(self, car_id: str) -> ActiveRecording | None:
         async with self._car_lock(car_id):
@@ -131,45 +163,64 @@ class Recorder:
         async with self._car_lock(car_id):
             return await self._stop(car_id, status=status)
 
-    async def _start(self, car_id: str, state: CarState | None, *, source: str = "live") -> SessionRow:
+    async def _start(
+        self,
+        car_id: str,
+        state: CarState | None,
+        *,
+        source: str = "live",
+        track: str | None = None,
+        labels: SessionLabels | None = None,
+    ) -> SessionRow:
         """Open a new session for car_id (files and database in the pool); raises AlreadyRecording."""
         if car_id in self.active or car_id in self._opening:
             raise AlreadyRecording(f"car {car_id} is already recording")
         self._opening.add(car_id)
         try:
             loop = asyncio.get_running_loop()
-            row, active = await loop.run_in_executor(self._pool, self._create, car_id, state, source)
+            row, active = await loop.run_in_executor(
+                self._pool, self._create, car_id, state, source, track, labels or SessionLabels()
+            )
         finally:
             self._opening.discard(car_id)
         self.active[car_id] = active
         return row
 
-    def _create(self, car_id: str, state: CarState | None, source: str) -> tuple[SessionRow, ActiveRecording]:
+    def _create(
+        self, car_id: str, state: CarState | None, source: str, track: str | None, labels: SessionLabels
+    ) -> tuple[SessionRow, ActiveRecording]:
         session_id = new_session_id()
         path = self.sessions_dir / session_id
-        meta = rec.SessionMeta(
-            session_id=session_id,
-            car_id=car_id,
-            created_at=time.time(),
-            source=source,
-            mode=state.mode if state else None,
-            model_id=state.model_id if state else None,
-            throttle=state.throttle if state else None,
-            artificial_delay_ms=state.artificial_delay_ms if state else None,
-        )
+        try:
+            meta = rec.SessionMeta(
+                session_id=session_id,
+                car_id=car_id,
+                created_at=time.time(),
+                source=source,
+                mode=state.mode if state else None,
+                model_id=state.model_id if state else None,
+                throttle=state.throttle if state else None,
+                artificial_delay_ms=state.artificial_delay_ms if state else None,
+                teacher_speed_m_s=state.teacher_speed_m_s if state else None,
+                pipelined=state.pipelined if state else None,
+                track=track,
+                name=labels.name,
+                notes=labels.notes,
+                tags=labels.tags,
+                speed_label=labels.speed_label,
+            )
+        except ValueError as exc:  # the REST models check the labels first; a caller that did not gets this
+            raise rec.InvalidRecordError(str(exc)) from None
         writer = rec.SessionWriter.create(path, meta)
         row = SessionRow(
             id=session_id,
             car_id=car_id,
             status=RECORDING,
             source=source,
-            mode=meta.mode,
-            model_id=meta.model_id,
-            throttle=meta.throttle,
-            artificial_delay_ms=meta.artificial_delay_ms,
             frame_count=0,
             started_at=meta.created_at,
             path=str(path),
+            **row_fields(meta),
         )
         self.db.add_session(row)
         log.info("car %s: recording session %s", car_id, session_id)
@@ -349,6 +400,32 @@ class Recorder:
             last = r.record(-1, with_jpeg=False).capture_time if n else None
         self.db.update_progress(row.id, n, first, last)
         out = self.db.set_status(row.id, status)
+        assert out is not None
+        return out
+
+    # ---- metadata -----------------------------------------------------------------------------------
+
+    async def edit_meta(self, session_id: str, **changes: object) -> SessionRow:
+        """Change the operator's metadata of a session (rec.EDITABLE_META_FIELDS): session.json first
+        (atomically; it travels with the folder), then its row. Recording or not: the car's lock keeps the
+        edit apart from a start, resume (which rewrites session.json) or stop of that car, and the
+        recording's writer never rewrites session.json. Raises SessionMissing, rec.InvalidRecordError."""
+        loop = asyncio.get_running_loop()
+        row = await loop.run_in_executor(self._pool, self.db.get_session, session_id)
+        if row is None or row.status == DELETED:
+            raise SessionMissing(f"no session {session_id}")
+        async with self._car_lock(row.car_id):
+            return await loop.run_in_executor(self._pool, self._edit_meta, session_id, changes)
+
+    def _edit_meta(self, session_id: str, changes: dict[str, object]) -> SessionRow:
+        row = self.db.get_session(session_id)  # again, under the lock: it may have moved to the trash
+        if row is None or row.status == DELETED:
+            raise SessionMissing(f"no session {session_id}")
+        try:
+            meta = rec.update_meta(row.path, **changes)
+        except rec.SessionNotFoundError as exc:
+            raise SessionMissing(f"session {session_id}: its folder is gone ({row.path})") from exc
+        out = self.db.update_session(session_id, **row_fields(meta))
         assert out is not None
         return out
 

@@ -30,6 +30,9 @@ class ServerSettings(BaseSettings):
     operator_token: str | None = None
     heartbeat_interval_s: float = Field(0.1, gt=0.0, le=0.25)  # the car's watchdog trips at 0.5 s
     command_timeout_s: float = Field(2.0, gt=0.0, le=30.0)
+    # a model load (download, sha256, warm-up) is answered 202 at once and settled within this
+    model_load_timeout_s: float = Field(120.0, gt=0.0, le=3600.0)
+    commands_kept_per_car: int = Field(64, ge=1, le=10_000)  # command outcomes kept for GET .../commands/{id}
     # Group-commit window: frames wait this long for their fsync. An fdatasync costs ~100 us of CPU whatever
     # it covers, so at 20 Hz per car 0.1 s puts ~2 frames in each (0.02 s: one each; +25 % server CPU).
     commit_interval_s: float = Field(0.1, ge=0.0, le=1.0)

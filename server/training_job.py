@@ -46,6 +46,8 @@ def train_argv(
         argv += ["--split", params.split]
     argv += ["--n-folds", str(params.n_folds), "--fold", str(params.fold)]
     argv += ["--epochs", str(params.epochs), "--patience", str(params.patience), "--seed", str(params.seed)]
+    if params.speed is not None:
+        argv += ["--speed", params.speed]
     if threads is not None:
         argv += ["--threads", str(threads)]
     argv += ["--out", str(runs_dir), "--name", name, "--progress-jsonl", str(progress_path)]
@@ -79,7 +81,8 @@ def _read_tail(path: Path, max_bytes: int) -> tuple[bytes, int]:
         return b"", 0
 
 
-def _events(path: Path) -> list[dict[str, Any]]:
+def read_events(path: Path) -> list[dict[str, Any]]:
+    """The JSON-object lines of a progress file that name an `event` (the trainer's and the recorder's)."""
     data, _ = _read_tail(path, MAX_PROGRESS_BYTES)
     events = []
     for line in data.split(b"\n"):
@@ -101,7 +104,7 @@ def read_progress(path: Path, *, queued: bool = False) -> ProgressState:
     phase = "loading"
     done: dict[str, Any] | None = None
     error: str | None = None
-    for ev in _events(path):
+    for ev in read_events(path):
         kind = ev["event"]
         if kind == "start":
             for k in ("train_samples", "val_samples", "max_epochs"):

@@ -43,6 +43,7 @@ class WireCar:
     # False: connect() starts no receive task, so nothing is ever read (the socket library stops reading
     # from TCP once a few messages wait); the waits below then never return.
     reads: bool = True
+    track: str | None = None  # what the hello says the car drives
     state: wire.CarState = field(
         default_factory=lambda: wire.CarState(
             mode="user",
@@ -92,6 +93,7 @@ class WireCar:
             backend="test",
             clock_offset_s=time.time() - time.monotonic(),
             state=self.state,
+            track=self.track,
         )
         await self.ws.send(wire.encode_car_message(hello))
         if self.reads:

@@ -34,10 +34,13 @@ def _train(args: argparse.Namespace) -> int:
     from trainer.datasets import DatasetConfig
     from trainer.errors import TrainerError
     from trainer.runs import RunSpec, train_run
+    from trainer.selection import run_speed, select_data
     from trainer.splits import SplitConfig
     from trainer.training import TrainConfig
 
     try:
+        selected = select_data(args.data, tags=args.tag, speed_label=args.speed_label)
+        speed = run_speed(selected, args.speed)
         frames = args.frames or (3 if args.arch == "conv3d" else 1)
         dataset = DatasetConfig.with_shift_ms(
             args.label_shift_ms, frames=frames, crop_top=args.crop_top, skip=args.skip, hz=args.hz
@@ -57,7 +60,7 @@ def _train(args: argparse.Namespace) -> int:
             precision=args.precision,
             threads=args.threads,
         )
-        name = args.name or f"{args.speed + '-' if args.speed else ''}{args.arch}"
+        name = args.name or f"{speed + '-' if speed else ''}{args.arch}"
         out = Path(args.out) / name
         cards = []
         for fold in folds:
@@ -70,13 +73,13 @@ def _train(args: argparse.Namespace) -> int:
                 seed=args.seed,
             )
             spec = RunSpec(
-                data=tuple(str(Path(p).resolve()) for p in args.data),
+                data=tuple(str(sel.path.resolve()) for sel in selected),
                 architecture=args.arch,
                 dataset=dataset,
                 split=split,
                 train=train_cfg,
                 label_field=args.label_field,
-                speed=args.speed,
+                speed=speed,
                 name=name,
             )
             run_dir = out / f"fold-{fold}" if len(folds) > 1 or args.fold == "all" else out
@@ -237,7 +240,20 @@ def _add_train(sub: Any) -> None:
         description="Train the single-frame Donkey CNN or the multi-frame 3D CNN on recorded "
         "sessions or Donkey tubs; writes card.json, weights.pt and model.onnx.",
     )
-    p.add_argument("data", nargs="+", help=DATA_HELP)
+    p.add_argument(
+        "data",
+        nargs="+",
+        help=DATA_HELP + "; a folder of sessions (e.g. the server's <data dir>/sessions) stands for the "
+        "sessions in it, in recording order",
+    )
+    p.add_argument(
+        "--tag",
+        action="append",
+        default=[],
+        metavar="TAG",
+        help="only sessions carrying this tag (session.json; repeat: all of them)",
+    )
+    p.add_argument("--speed-label", help="only sessions of this speed label (session.json)")
     p.add_argument("--arch", choices=["linear", "conv3d"], default="linear", help="network (default linear)")
     p.add_argument(
         "--frames", type=int, choices=[1, 3], help="frames per sample (default 1 linear, 3 conv3d)"
@@ -277,7 +293,11 @@ def _add_train(sub: Any) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto")
     p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--speed", help="speed label of the training data (e.g. slow, fast) for evaluate/ood")
+    p.add_argument(
+        "--speed",
+        help="speed label of the training data (e.g. slow, fast) for evaluate/ood; default: the one the "
+        "sessions' speed_label agree on (refused when they disagree)",
+    )
     p.add_argument("--name", help="run name (default SPEED-ARCH)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
     p.add_argument("--progress-jsonl", help="append machine-readable progress lines to this file")

@@ -6,6 +6,7 @@ Errors::
     └── TrainerError
         ├── TubError            a Donkey tub that is missing, corrupt or partial
         ├── SourceError         a recording that cannot be opened as training data
+        ├── SelectionError      sessions that cannot be selected as asked, or disagree on their speed label
         ├── DatasetError        a dataset that cannot be built (no samples, bad crop, unknown frames, ...)
         ├── SplitError          a split that cannot be made (too few samples for the folds, bad fraction)
         ├── ModelError          an architecture that cannot be built for the given input shape
@@ -28,6 +29,10 @@ class TubError(TrainerError):
 
 class SourceError(TrainerError):
     """A recording (session or tub) that cannot be opened as training data."""
+
+
+class SelectionError(TrainerError):
+    """Sessions that cannot be selected by their metadata as asked, or whose speed labels disagree."""
 
 
 class DatasetError(TrainerError):

@@ -65,7 +65,10 @@ def load_group(path: str | Path) -> Group:
         raise EvaluationError(f"{p}: trained on all data (split all): no validation fold to evaluate")
     archs, speeds = {s.architecture for s in specs}, {s.speed for s in specs}
     if len(archs) != 1 or len(speeds) != 1 or None in speeds:
-        raise EvaluationError(f"{p}: runs must share one architecture and a speed label (train with --speed)")
+        raise EvaluationError(
+            f"{p}: runs must share one architecture and a speed label (give the sessions a speed_label "
+            "before training, or train with --speed)"
+        )
     return Group(specs[0].name or p.name, archs.pop(), str(speeds.pop()), runs, specs, ids, paths)
 
 

@@ -4,7 +4,7 @@ Mapping (tub -> session): ``_session_id`` -> segment, ``_index`` -> seq, ``_time
 capture time (Donkey stamps after inference, so this is the best a tub offers), ``user/angle`` ->
 steering, ``user/throttle`` -> throttle, ``user/mode`` -> mode (Donkey's local_angle / local become
 pilot_steering / pilot), ``pilot/angle``/``pilot/throttle`` -> pilot outputs, ``deleted_indexes`` ->
-deletion marks, tub sessions and user metadata -> session notes. Every record is validated as a frame
+deletion marks, tub sessions and user metadata -> session provenance. Every record is validated as a frame
 header, and every image as a whole, decodable JPEG, before anything is written: a bad one fails the import
 with a `TubError` naming the record and file (`drivelab tub check` lists them all, `drivelab tub repair`
 salvages the rest) rather than being skipped, since a silently skipped frame would change the runs a
@@ -108,7 +108,7 @@ def import_tub(tub_path: str | Path, session_path: str | Path, *, car_id: str = 
         car_id=car_id,
         created_at=float(created) if isinstance(created, (int, float)) else time.time(),
         source="tub-import",
-        notes={
+        provenance={
             "tub": {"path": str(Path(tub_path).resolve()), "metadata": tub.metadata, "sessions": tub.sessions}
         },
     )
@@ -220,7 +220,7 @@ def export_session(session_path: str | Path, tub_path: str | Path, *, max_len: i
     extra = exported_inputs()
     inputs = [IMAGE_KEY, ANGLE_KEY, THROTTLE_KEY, *extra]
     types = ["image_array", "float", "float", *extra.values()]
-    tub_notes = meta.notes.get("tub", {}) if isinstance(meta.notes.get("tub"), dict) else {}
+    tub_notes = meta.provenance.get("tub", {}) if isinstance(meta.provenance.get("tub"), dict) else {}
     metadata = dict(tub_notes.get("metadata", {}))
     layout = TubLayout(
         inputs=inputs, types=types, metadata=metadata, max_len=max_len, created_at=meta.created_at

@@ -10,6 +10,7 @@ stopped until the link is back *and* the operator re-arms.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -25,7 +26,8 @@ class GuardError(DrivelabError, RuntimeError):
 
 
 class GuardedBackend:
-    """A CarBackend that applies STOP unless armed, not e-stopped and linked; adds the steering trim."""
+    """A CarBackend that applies STOP unless armed, not e-stopped and linked; adds the steering trim and caps
+    |throttle| at `max_throttle`."""
 
     def __init__(
         self,
@@ -43,6 +45,7 @@ class GuardedBackend:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.stall_timeout_s = stall_timeout_s
         self.steering_trim = 0.0
+        self.max_throttle = 1.0  # the car's cap on |throttle|: every mode, every command (set_max_throttle)
         self.armed = False
         self.estopped = False
         self.stop_reason: str | None = "not armed"
@@ -67,6 +70,13 @@ class GuardedBackend:
     def allowed(self) -> bool:
         """May the car move right now?"""
         return self.armed and not self.estopped and self.link_ok()
+
+    def set_max_throttle(self, max_throttle: float) -> None:
+        """Cap |throttle| at actuation from the next command on (every mode, the teacher and the remote user
+        alike); GuardError outside [0, 1]. The cap only ever lowers a command's throttle, never raises it."""
+        if not (math.isfinite(max_throttle) and 0.0 <= max_throttle <= 1.0):
+            raise GuardError(f"max throttle must be within [0, 1], got {max_throttle!r}")
+        self.max_throttle = float(max_throttle)
 
     def arm(self) -> None:
         """Clear the e-stop and watchdog latches; refused without a live link."""
@@ -111,7 +121,8 @@ class GuardedBackend:
             if not self.allowed():
                 return self.backend.apply(STOP)
             trimmed = Command(command.steering + self.steering_trim, command.throttle).clamped()
-            return self.backend.apply(trimmed)
+            cap = self.max_throttle  # read once: the link thread may lower it while this frame is applied
+            return self.backend.apply(Command(trimmed.steering, max(-cap, min(cap, trimmed.throttle))))
 
     def stop(self) -> None:
         """Stop the actuators; if the drive loop holds the lock (blocked in apply), stop without it."""

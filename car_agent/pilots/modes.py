@@ -16,7 +16,7 @@ from car_agent.pilots.onnx import OnnxPilot
 from car_agent.pilots.remote import RemoteUserPilot
 from drivelab.core.errors import DrivelabError
 from drivelab.core.types import STOP, Command, Observation, Pilot
-from drivelab.core.wire import MODES, Mode
+from drivelab.core.wire import MODES, Mode, TeacherThrottle, ThrottleSource
 
 
 class ModePilotError(DrivelabError, ValueError):
@@ -55,13 +55,26 @@ class ModePilot:
         self._teacher_label: Callable[[Observation], float] | None = getattr(teacher, "label", None)
         self._pose = pose
         self.model: OnnxPilot | None = None
-        self.throttle = 0.0  # the operator's constant throttle (pilot_steering)
+        # The operator's constant throttle: pilot_steering's throttle, and the teacher's at "constant"
+        # (docs/speed.md has what throttle means in each mode). Unused in user and pilot modes.
+        self.throttle = 0.0
+        # teacher mode's throttle: the teacher's own speed plan, or the operator's constant throttle
+        self.teacher_throttle: TeacherThrottle = "speed_plan"
         self.shadow = False
         self.mode: Mode = "user"
         self.set_mode(mode)
         self._decisions: OrderedDict[int, Decision] = OrderedDict()
         self._keep = keep_decisions
         self._lock = threading.Lock()
+
+    def throttle_source(self) -> ThrottleSource:
+        """What decides the throttle in the current mode (before the car's max-throttle cap)."""
+        mode = self.mode
+        if mode == "teacher":
+            return self.teacher_throttle
+        if mode == "pilot_steering":
+            return "constant"
+        return "model" if mode == "pilot" else "user"
 
     def model_name(self) -> str:
         return self.model.name if self.model is not None else "no model"
@@ -125,6 +138,8 @@ class ModePilot:
                 label = cmd.steering
         elif mode == "teacher":
             cmd = teacher_cmd if teacher_cmd is not None else STOP
+            if teacher_cmd is not None and self.teacher_throttle == "constant":
+                cmd = Command(teacher_cmd.steering, self.throttle).clamped()  # the paper's constant throttle
             reported = cmd
         elif mode == "pilot_steering" and model is not None:
             cmd = Command(model(obs).steering, self.throttle).clamped()

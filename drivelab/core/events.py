@@ -48,6 +48,10 @@ class EventKind(StrEnum):
     FAULT = "fault"
     NOTE = "note"
     INFO = "info"
+    # The operator's corrections of the lap table (server/laps.py replays them in order): `lap` names the lap
+    # as numbered when the correction was made, data["source"] the lap source whose table it corrects.
+    LAP_REJECT = "lap_reject"  # that lap does not count (detail: why)
+    LAP_SPLIT = "lap_split"  # that lap was two: a crossing was missed at `time` (car clock)
 
 
 # What a car may report. Marks, deletions and operator commands are the server's to record: a car that sends

@@ -38,6 +38,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import shutil
 import struct
 import tempfile
@@ -68,9 +69,11 @@ from drivelab.core.events import (
 from drivelab.core.wire import FrameHeader
 
 # 1: the first landing (frames only, deletion marks in deleted.json). 2: + events.dlrec, deletion marks as
-# events, frame headers are StoredFrame (with "type"). 3: frames may carry battery_v. A reader reads every
-# version up to its own and refuses newer ones (their records may hold fields it does not know).
-FORMAT_VERSION = 3
+# events, frame headers are StoredFrame (with "type"). 3: frames may carry battery_v. 4: session.json carries
+# name, notes (text), tags, speed_label, teacher_speed_m_s, pipelined and track; the former "notes" object is
+# "provenance"; events may be lap_reject / lap_split. A reader reads every version up to its own and
+# refuses newer ones (their records may hold fields it does not know).
+FORMAT_VERSION = 4
 META_FILE = "session.json"
 DELETED_FILE = "deleted.json"
 EVENTS_FILE = "events.dlrec"
@@ -146,9 +149,62 @@ FRAME_COLUMNS: dict[str, str] = {
 }
 
 
+# What an operator may write into a session's metadata (REST, the CLI, headless recording), checked wherever
+# a SessionMeta is built or read. Tags and speed labels are short identifiers so they can be matched exactly
+# (`GET /api/sessions?tag=slow`, `drivelab train --tag slow`); docs/metadata.md is the how-to.
+TAG_PATTERN = r"^[a-z0-9][a-z0-9_.:-]{0,31}$"  # lowercase: "Slow" and "slow" would be two tags otherwise
+MAX_TAGS = 16
+MAX_NAME_CHARS = 120
+MAX_NOTES_CHARS = 10_000
+# The speed labels the paper's tables use; any other label of TAG_PATTERN ("1.2mps", "fast-battery-low") is
+# accepted too: `drivelab evaluate` groups runs by whatever label their data had.
+SPEED_LABELS: tuple[str, ...] = ("slow", "medium", "fast")
+_TAG_RE = re.compile(TAG_PATTERN)
+_CONTROL_RE = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")  # tab and newline are text; other controls are not
+
+
+def check_tag(value: Any, what: str = "tag") -> str:
+    """A tag or speed label as stored, or ValueError saying what is wrong with it."""
+    if not isinstance(value, str) or not _TAG_RE.fullmatch(value):
+        raise ValueError(
+            f"{what} {value!r}: 1-32 characters, lowercase letters, digits and - _ . : (starting with a "
+            "letter or digit)"
+        )
+    return value
+
+
+def check_tags(values: Iterable[Any]) -> tuple[str, ...]:
+    """Tags as stored: each checked, duplicates refused, at most MAX_TAGS (order kept)."""
+    if isinstance(values, str):
+        raise ValueError("tags is a list of tags, not one string")
+    tags = tuple(check_tag(v) for v in values)
+    if len(set(tags)) != len(tags):
+        raise ValueError(f"tags {list(tags)} lists a tag twice")
+    if len(tags) > MAX_TAGS:
+        raise ValueError(f"at most {MAX_TAGS} tags, got {len(tags)}")
+    return tags
+
+
+def check_text(value: Any, what: str, max_chars: int, *, one_line: bool = False) -> str:
+    """Free text as stored: a string of at most max_chars, without control characters."""
+    if not isinstance(value, str):
+        raise ValueError(f"{what} must be text, got {type(value).__name__}")
+    if len(value) > max_chars:
+        raise ValueError(f"{what}: at most {max_chars} characters, got {len(value)}")
+    if _CONTROL_RE.search(value) or (one_line and ("\n" in value or "\t" in value)):
+        raise ValueError(f"{what}: no control characters{' or line breaks' if one_line else ''}")
+    return value
+
+
 @dataclass(frozen=True)
 class SessionMeta:
-    """Session metadata, stored as session.json."""
+    """Session metadata, stored as session.json: the durable truth that travels with the folder (the
+    server's database mirrors it for queries).
+
+    The settings in force when recording started (mode, model, throttle, teacher speed, delay, pipelined,
+    track) are facts of the car; name, notes, tags and speed label are the operator's and may be edited
+    later (`update_meta`). `provenance` holds machine-written facts about where the data came from (a tub
+    import's manifest, a repair); before format 4 it was called `notes`."""
 
     session_id: str
     car_id: str
@@ -158,10 +214,27 @@ class SessionMeta:
     model_id: str | None = None
     throttle: float | None = None
     artificial_delay_ms: float | None = None
-    notes: dict[str, Any] = field(default_factory=dict)
+    teacher_speed_m_s: float | None = None  # the simulator teacher's target speed, when it had one
+    pipelined: bool | None = None  # commands in a delay line at full frame rate (None: not known)
+    track: str | None = None  # the track the car said it drives (the simulator's track name)
+    name: str | None = None  # a short title (one line)
+    notes: str = ""  # the operator's free text
+    tags: tuple[str, ...] = ()  # see TAG_PATTERN
+    speed_label: str | None = None  # e.g. "slow", "fast" (SPEED_LABELS, or any label of TAG_PATTERN)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_tags(self.tags)
+        if self.speed_label is not None:
+            check_tag(self.speed_label, "speed label")
+        if self.name is not None:
+            check_text(self.name, "name", MAX_NAME_CHARS, one_line=True)
+        check_text(self.notes, "notes", MAX_NOTES_CHARS)
+        if self.pipelined is not None and not isinstance(self.pipelined, bool):
+            raise ValueError(f"pipelined must be true, false or null, got {self.pipelined!r}")
 
     def to_json(self) -> dict[str, Any]:
-        return {"format_version": FORMAT_VERSION, **asdict(self)}
+        return {"format_version": FORMAT_VERSION, **asdict(self), "tags": list(self.tags)}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SessionMeta:
@@ -173,6 +246,14 @@ class SessionMeta:
                 "(a newer drivelab wrote it?)"
             )
         try:
+            if version < 4:  # the machine-written facts were "notes" (an object); there was no free text
+                provenance, notes = data.get("notes") or {}, ""
+            else:
+                provenance, notes = data.get("provenance") or {}, data.get("notes", "")
+            tags = data.get("tags") or []
+            if not isinstance(tags, list):
+                raise TypeError(f"tags must be a list, got {type(tags).__name__}")
+            name, speed_label, track = data.get("name"), data.get("speed_label"), data.get("track")
             return cls(
                 session_id=str(data["session_id"]),
                 car_id=str(data["car_id"]),
@@ -182,10 +263,36 @@ class SessionMeta:
                 model_id=data.get("model_id"),
                 throttle=_opt_float(data.get("throttle")),
                 artificial_delay_ms=_opt_float(data.get("artificial_delay_ms")),
-                notes=dict(data.get("notes") or {}),
+                teacher_speed_m_s=_opt_float(data.get("teacher_speed_m_s")),
+                pipelined=data.get("pipelined"),
+                track=None if track is None else str(track),
+                name=name,
+                notes=notes,
+                tags=tuple(tags),
+                speed_label=speed_label,
+                provenance=dict(provenance),
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise RecordingError(f"invalid session.json: {exc!r}") from exc
+            raise RecordingError(f"invalid session.json: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class SessionLabels:
+    """The operator's metadata of a new session (name, notes, tags, speed label), checked by the rules
+    SessionMeta applies, so a bad label is refused before anything is recorded; ValueError names the field."""
+
+    name: str | None = None
+    notes: str = ""
+    tags: tuple[str, ...] = ()
+    speed_label: str | None = None
+
+    def __post_init__(self) -> None:
+        check_tags(self.tags)
+        if self.speed_label is not None:
+            check_tag(self.speed_label, "speed label")
+        if self.name is not None:
+            check_text(self.name, "name", MAX_NAME_CHARS, one_line=True)
+        check_text(self.notes, "notes", MAX_NOTES_CHARS)
 
 
 def _opt_float(v: Any) -> float | None:
@@ -193,17 +300,25 @@ def _opt_float(v: Any) -> float | None:
 
 
 def _atomic_write_json(path: Path, data: Any) -> None:
-    """Write JSON via tmp + fsync + rename + dir fsync: readers see the old or the new file, never half."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(json.dumps(data, indent=1, sort_keys=True).encode())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    """Write JSON via tmp + fsync + rename + dir fsync: readers see the old or the new file, never half.
+
+    The temporary file has a unique name (mkstemp), so two writers never write into each other's."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with open(fd, "wb") as f:
+            f.write(json.dumps(data, indent=1, sort_keys=True).encode())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    fsync_dir(path.parent)
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory: a rename or a new file in it survives a power cut."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -483,6 +598,11 @@ def replay_deleted(events: Iterable[Event], n_frames: int, initial: Iterable[int
     return frozenset(i for i in deleted if 0 <= i < n_frames)
 
 
+def read_events(path: str | os.PathLike[str]) -> list[StoredEvent]:
+    """A session's durable events in stored order, without opening its frames (cheap: events.dlrec only)."""
+    return _read_events_file(Path(path) / EVENTS_FILE).events
+
+
 def mark_events(
     kind: EventKind,
     indexes: Iterable[int],
@@ -578,7 +698,42 @@ def write_meta(path: str | os.PathLike[str], meta: SessionMeta) -> None:
     p = Path(path)
     if not (p / META_FILE).exists():
         raise SessionNotFoundError(f"no session at {p}")
-    _atomic_write_json(p / META_FILE, meta.to_json())
+    with _meta_lock(p):
+        _atomic_write_json(p / META_FILE, meta.to_json())
+
+
+# The fields of session.json an operator may edit; the rest are facts of the recording.
+EDITABLE_META_FIELDS: tuple[str, ...] = ("name", "notes", "tags", "speed_label")
+_META_LOCKS: dict[str, threading.Lock] = {}
+_META_LOCKS_GUARD = threading.Lock()
+
+
+def _meta_lock(path: Path) -> threading.Lock:
+    """One lock per session folder in this process: a read-modify-write of session.json is one step."""
+    with _META_LOCKS_GUARD:
+        return _META_LOCKS.setdefault(str(path.resolve()), threading.Lock())
+
+
+def update_meta(path: str | os.PathLike[str], **changes: Any) -> SessionMeta:
+    """Change the operator's fields of session.json (EDITABLE_META_FIELDS) atomically; returns the new meta.
+
+    Read, change and replace happen under the folder's lock, so concurrent edits in this process cannot
+    lose each other; a value that SessionMeta refuses raises InvalidRecordError and changes nothing. Safe
+    while a SessionWriter appends to the session: the writer never rewrites session.json after it opened."""
+    unknown = set(changes) - set(EDITABLE_META_FIELDS)
+    if unknown:
+        raise InvalidRecordError(f"not editable: {sorted(unknown)} (editable: {list(EDITABLE_META_FIELDS)})")
+    p = Path(path)
+    with _meta_lock(p):
+        meta = read_meta(p)
+        if "tags" in changes:
+            changes["tags"] = tuple(changes["tags"])
+        try:
+            new = replace(meta, **changes)
+        except (TypeError, ValueError) as exc:
+            raise InvalidRecordError(f"session {meta.session_id}: {exc}") from None
+        _atomic_write_json(p / META_FILE, new.to_json())
+    return new
 
 
 class SessionWriter:
@@ -623,7 +778,7 @@ class SessionWriter:
         p.mkdir(parents=True, exist_ok=True)
         _atomic_write_json(p / META_FILE, meta.to_json())
         writer = cls(p, meta, 0, 0, file_bytes=file_bytes)
-        _fsync_dir(p)
+        fsync_dir(p)
         return writer
 
     @classmethod
@@ -661,7 +816,9 @@ class SessionWriter:
             if read.size > read.end:
                 os.truncate(p / EVENTS_FILE, read.end)
         file_no = int(files[-1].name[7:12]) if files else 0
-        write_meta(p, meta)  # format_version: FORMAT_VERSION
+        with _meta_lock(p):  # upgraded to FORMAT_VERSION; read again: an edit may have landed during the scan
+            meta = read_meta(p)
+            _atomic_write_json(p / META_FILE, meta.to_json())
         writer = cls(p, meta, file_no, count, file_bytes=file_bytes)
         writer._last_seq = last_seq
         writer._events = len(events)
@@ -784,7 +941,7 @@ class SessionWriter:
         self._file_no += 1
         self._fd = _open_append(self.path / _data_name(self._file_no))
         self._file_size = 0
-        _fsync_dir(self.path)
+        fsync_dir(self.path)
 
     def close(self) -> None:
         """sync() and release the files; safe to call twice."""
@@ -1212,7 +1369,7 @@ def repair_session(
     of delete / restore events are remapped to the new numbering so every mark stays on its frame; a
     format-1 deleted.json becomes a first `delete` event. An unreadable session.json is replaced by
     a stand-in (session_id: the folder's name, car_id and source "unknown", created_at: the first frame's
-    wall_time) and says so in notes["repaired"]. The session appears at `out` only when complete (it is
+    wall_time) and says so in provenance["repaired"]. The session appears at `out` only when complete (it is
     written into a temporary sibling folder, then renamed). Raises RecordingError when `out` exists and is
     not an empty folder, is `path` or lies inside it, or when `path` names a newer format."""
     src, dst = Path(path), Path(out)
@@ -1284,8 +1441,8 @@ def repair_session(
         health.problems = _sorted_problems(src, problems)
         report = RepairReport(src, dst, health.frames, written, health, dropped)
         writer.close()
-        notes = {
-            **stand_in.notes,
+        provenance = {
+            **stand_in.provenance,
             "repaired": {
                 "from": str(rsrc),
                 "at": time.time(),
@@ -1297,11 +1454,11 @@ def repair_session(
             },
         }
         created = stand_in.created_at if meta is not None else (first_wall or 0.0)
-        write_meta(tmp, replace(stand_in, notes=notes, created_at=created))
+        write_meta(tmp, replace(stand_in, provenance=provenance, created_at=created))
         if dst.exists():
             dst.rmdir()  # empty (checked above)
         os.rename(tmp, dst)
-        _fsync_dir(dst.parent)
+        fsync_dir(dst.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -11,11 +11,14 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from drivelab.core.events import Event
+
+if TYPE_CHECKING:
+    from drivelab.core.wire import TrackOutline
 
 
 def _finite(x: float, default: float = 0.0) -> float:
@@ -131,14 +134,29 @@ class PoseSource(Protocol):
 
 
 @runtime_checkable
+class TrackSource(Protocol):
+    """A backend that knows the track it drives (the simulator): its outline goes to the server in hello."""
+
+    def track_outline(self) -> TrackOutline: ...
+
+
+@runtime_checkable
 class SpeedSettable(Protocol):
     """A pilot (the simulator's teacher) whose target speed, or speed cap, the operator may change live."""
 
     def set_target_speed(self, speed_m_s: float) -> None: ...
 
     def target_speed_m_s(self) -> float | None:
-        """The speed (m/s) it drives to now; None while it drives a fixed throttle instead."""
+        """The speed (m/s) of its plan: what it drives to unless told to steer at a constant throttle."""
         ...
+
+
+@runtime_checkable
+class ConstantThrottle(Protocol):
+    """A pilot (the simulator's teacher) that can steer at the operator's constant throttle instead of its
+    own speed plan; told the throttle (None: back to the plan) so that its predictions use what is applied."""
+
+    def set_constant_throttle(self, throttle: float | None) -> None: ...
 
 
 @runtime_checkable

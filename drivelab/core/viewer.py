@@ -34,6 +34,20 @@ class RecordingPublic(_Msg):
     frames: int
 
 
+class TargetPublic(_Msg):
+    """A car's target lap time (or speed) and what the server's tuner is doing about it (docs/speed.md)."""
+
+    lap_time_s: float | None  # the target: a lap time, or
+    speed_m_s: float | None  # a mean speed (m/s); exactly one is set
+    tolerance: float  # the band it is held in (0.03: +-3 %)
+    status: Literal["holding", "waiting", "paused"]  # adjusting; not yet (learning a lap); not adjusting
+    reason: str  # why (paused: "car e-stopped", "car disconnected", ...), or what it did last
+    controls: Literal["throttle", "teacher_speed"] | None  # what it adjusts now (from throttle_source)
+    adjustments: int  # commands it had acked since the target was set
+    last_lap_time_s: float | None  # the last lap it judged
+    last_error: float | None  # that lap's pace error (+0.012: 1.2 % slow)
+
+
 class CarPublic(_Msg):
     """A car as the dashboard and GET /api/cars see it."""
 
@@ -49,6 +63,13 @@ class CarPublic(_Msg):
         float | None
     )  # the simulator teacher's target speed (None: no teacher, or fixed throttle)
     pipelined: bool | None
+    # the car's cap on |throttle| (every mode), the teacher's throttle (speed_plan | constant), and what
+    # decides the throttle now (user | speed_plan | constant | model): the throttle control acts only at
+    # "constant", the teacher speed only at "speed_plan" (docs/speed.md)
+    max_throttle: float | None = None
+    teacher_throttle: str | None = None
+    throttle_source: str | None = None
+    target: TargetPublic | None = None  # the target lap time (or speed) the server holds, None: none
     track: str | None  # the track it drives, as its hello said
     armed: bool | None
     estopped: bool | None

@@ -32,7 +32,7 @@ from drivelab.core.errors import AuthError, DrivelabError
 from drivelab.core.events import Event, Seconds, Seq, Text
 
 # 2: events carry `eseq` and are acknowledged (event_ack)
-# 3: hello.track, state.teacher_speed_m_s, state.pipelined
+# 3: hello.track and .track_outline, state.teacher_speed_m_s, state.pipelined
 PROTOCOL_VERSION = 3
 FRAME_MAGIC = b"DLFR"
 _PREFIX = struct.Struct(">4sBH")  # magic, protocol version, header length
@@ -93,10 +93,28 @@ Ident = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}$")]
 ModelId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:+-]*$")]
 Millis = Annotated[float, Field(ge=0.0, le=600_000.0)]
 Pose = tuple[Seconds, Seconds, Seconds]  # x m, y m, yaw rad
+# the teacher's throttle: its speed plan (teacher_speed_m_s), or the operator's constant throttle
+TeacherThrottle = Literal["speed_plan", "constant"]
+ThrottleSource = Literal["user", "speed_plan", "constant", "model"]
 
 
 class _Msg(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False, strict=False)
+
+
+Metres = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]
+MAX_OUTLINE_POINTS = 2000  # a 100 m track at 5 cm; a hello stays well under MAX_TEXT_BYTES
+
+
+class TrackOutline(_Msg):
+    """The track a car drives, for maps: its closed centreline (x, y m in the car's pose frame, in driving
+    order from the start/finish line) and its width. A car whose backend knows its track sends it in hello."""
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    width_m: Annotated[float, Field(gt=0.0, le=10.0)]
+    centreline: Annotated[
+        tuple[tuple[Metres, Metres], ...], Field(min_length=3, max_length=MAX_OUTLINE_POINTS)
+    ]
 
 
 class CarState(_Msg):
@@ -105,17 +123,24 @@ class CarState(_Msg):
     mode: Mode
     armed: bool  # False after e-stop or watchdog trip until the operator re-arms
     estopped: bool
-    throttle: Unit  # the operator's constant throttle (pilot_steering mode and the teacher's cap)
+    throttle: Unit  # the operator's constant throttle (pilot_steering, and teacher mode at "constant")
     steering_trim: Annotated[float, Field(ge=-0.5, le=0.5)]
     artificial_delay_ms: Annotated[float, Field(ge=0.0, le=5000.0)]
     recording: bool
     model_id: ModelId | None
     link_ok: bool
     stop_reason: Text | None = None  # why the car is stopped, when it is ("estop", "watchdog", "not armed")
-    # the simulator teacher's target speed (m/s; its profile's cap), None without a teacher or while it drives
-    # a fixed throttle
+    # the simulator teacher's target speed (m/s; its profile's cap), None without a teacher; in force when
+    # throttle_source is "speed_plan"
     teacher_speed_m_s: Annotated[float, Field(ge=0.0, le=6.0)] | None = None
     pipelined: bool = False  # frames keep coming at hz while commands wait in the delay line
+    # Speed and throttle (docs/speed.md). max_throttle caps |throttle| at actuation in every mode;
+    # teacher_throttle is where the teacher's throttle comes from (None without a teacher);
+    # throttle_source says what decides the throttle now: the remote user, the teacher's speed plan, the
+    # operator's constant `throttle` (pilot_steering, or the teacher at "constant"), or the model.
+    max_throttle: Annotated[float, Field(ge=0.0, le=1.0)] = 1.0
+    teacher_throttle: TeacherThrottle | None = None
+    throttle_source: ThrottleSource | None = None
 
 
 # ---- car -> server ---------------------------------------------------------------------------------------
@@ -137,6 +162,7 @@ class Hello(_Msg):
     agent_version: Annotated[str, Field(max_length=64)] = ""
     # the track it drives: the simulator's track name or file, or what the operator gave a real car (--track)
     track: Annotated[str, Field(max_length=200)] | None = None
+    track_outline: TrackOutline | None = None  # the track's shape, when the backend knows it (the simulator)
     state: CarState
 
 
@@ -237,6 +263,15 @@ class SetPilotOptions(_Msg):
     nominal_compute_ms: Annotated[float, Field(ge=0.0, le=5000.0)] | None = None
     # the simulator teacher's target speed (m/s), or its curvature profile's cap, in teacher mode and labels
     teacher_speed_m_s: Annotated[float, Field(ge=0.05, le=6.0)] | None = None
+    # teacher mode's throttle: the teacher's speed plan, or the operator's constant throttle (paper's setup)
+    teacher_throttle: TeacherThrottle | None = None
+
+
+class SetMaxThrottle(_Msg):
+    """The car's own cap on |throttle|, applied at actuation to every mode's command (the car's safety)."""
+
+    kind: Literal["set_max_throttle"] = "set_max_throttle"
+    max_throttle: Annotated[float, Field(ge=0.0, le=1.0)]
 
 
 class EStop(_Msg):
@@ -267,7 +302,17 @@ class LoadModel(_Msg):
 
 
 AnyCommand = (
-    SetMode | SetThrottle | SetTrim | SetDelay | SetPilotOptions | EStop | Arm | Reset | Record | LoadModel
+    SetMode
+    | SetThrottle
+    | SetTrim
+    | SetDelay
+    | SetPilotOptions
+    | SetMaxThrottle
+    | EStop
+    | Arm
+    | Reset
+    | Record
+    | LoadModel
 )
 CommandBody = Annotated[AnyCommand, Field(discriminator="kind")]
 COMMAND_KINDS: tuple[str, ...] = tuple(c.model_fields["kind"].default for c in get_args(AnyCommand))

@@ -8,9 +8,13 @@ advances the physics to the wall clock, and capture times are on that clock (Rea
 from __future__ import annotations
 
 import logging
+import math
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from drivelab.core import wire
 from drivelab.core.events import Event, EventKind, EventSource
 from drivelab.core.types import Clock, Command, Observation, RealClock
 from drivelab.sim.config import SimConfig
@@ -21,6 +25,7 @@ from drivelab.sim.world import Simulator
 
 log = logging.getLogger(__name__)
 
+OUTLINE_STEP_M = 0.05  # spacing of the centreline points sent for maps
 MAX_CATCH_UP_S = 2.0  # real time: a larger lag behind the wall clock pauses the world instead
 
 
@@ -39,6 +44,46 @@ class VirtualClock:
 
     def sleep_until(self, t: float) -> None:
         self.sim.step_to(t)
+
+
+class PacedClock:
+    """Sim time for a live car that runs up to `time_scale` times faster than the wall clock (`--time-scale`).
+
+    Like the virtual clock, its time moves only when the drive loop sleeps, so every decision is taken at
+    its sim time (20 Hz of sim time) however busy the CPU is; `sleep_until` also waits on the wall clock
+    until that sim time is due at K x speed. A slow CPU therefore slows the world, never skips decisions; a
+    lag beyond `max_lag_s` of wall time is forgiven rather than caught up in a burst. Only the sim runs
+    faster: heartbeats, the watchdog and the remote user's timeout stay on the wall clock.
+    """
+
+    def __init__(
+        self,
+        time_scale: float,
+        *,
+        wall: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        max_lag_s: float = 0.25,
+    ) -> None:
+        if not (math.isfinite(time_scale) and 0.01 <= time_scale <= 1000.0):
+            raise SimError(f"time scale must be within [0.01, 1000], got {time_scale!r}")
+        self.time_scale = float(time_scale)
+        self._wall, self._sleep, self._max_lag_s = wall, sleep, max_lag_s
+        self._wall0 = wall()
+        self._t0 = self._t = self._wall0  # starts at the monotonic clock, so capture times look like one
+
+    def now(self) -> float:
+        return self._t
+
+    def sleep_until(self, t: float) -> None:
+        if t <= self._t:
+            return
+        due = self._wall0 + (t - self._t0) / self.time_scale
+        late = self._wall() - due
+        if late > self._max_lag_s:
+            self._wall0 += late  # behind the pace: restart it from now instead of racing to catch up
+        elif late < 0:
+            self._sleep(-late)
+        self._t = t
 
 
 class SimBackend:
@@ -114,6 +159,16 @@ class SimBackend:
             events = self.sim.drain_events()
         return [sim_event_to_event(replace(e, time=e.time + self._origin)) for e in events]
 
+    def track_outline(self) -> wire.TrackOutline:
+        """The track's centreline every ~5 cm from the start line, for the server's maps (TrackSource)."""
+        track = self.sim.track
+        step = max(1, round(OUTLINE_STEP_M / track.step))
+        idx = range(0, len(track.x), step)
+        if len(idx) > wire.MAX_OUTLINE_POINTS:
+            idx = range(0, len(track.x), -(-len(track.x) // wire.MAX_OUTLINE_POINTS))
+        points = tuple((round(float(track.x[i]), 4), round(float(track.y[i]), 4)) for i in idx)
+        return wire.TrackOutline(name=track.name, width_m=track.width, centreline=points)
+
     def pose(self) -> tuple[float, float, float]:
         """Ground-truth pose (x m, y m, yaw rad), for the frame header (a pilot never sees it)."""
         car = self.sim.car
@@ -165,13 +220,20 @@ def make_sim(
     speed: SpeedPlan | str = "fast",
     predictive: bool = False,
     latency_s: float = 0.024,
+    time_scale: float = 1.0,
 ) -> SimCar:
     """A simulated car: virtual time by default, real time (wall clock) with `realtime=True`.
+
+    `time_scale` K != 1 (real time only) runs the live world up to K times faster than the wall clock on a
+    `PacedClock`: 30 laps of a lap-time test in a fraction of their sim time, through the same agent.
 
     `latency_s` is the teacher's expected capture -> apply time (compute + artificial delay), for its
     predictive option; `teacher.set_latency()` again when the delay changes.
     """
     sim = Simulator(config or SimConfig())
-    backend = SimBackend(sim, realtime=realtime)
+    if time_scale != 1.0 and not realtime:
+        raise SimError("time_scale is for a live (realtime) simulated car; virtual time runs flat out")
+    paced = PacedClock(time_scale) if realtime and time_scale != 1.0 else None
+    backend = SimBackend(sim, realtime=realtime, clock=paced)
     teacher = Teacher(sim, speed, predictive=predictive, latency_s=latency_s)
     return SimCar(sim, backend, backend.clock, teacher)

@@ -1,4 +1,5 @@
-"""`drivelab sim drive` and `drivelab sim preview`: the teacher on the simulated car, headless, virtual time.
+"""`drivelab sim drive`, `preview` and `record` (drivelab/sim/record_cli.py): the simulated car, headless, in
+virtual time.
 
 Only the standard library is imported here; the simulator is imported when a command runs.
 """
@@ -14,8 +15,10 @@ SPEED_HELP = "slow (~24 s laps), fast (~15 s), expert (~8.3 s, curvature profile
 
 
 def add_commands(subparsers: Any) -> None:
-    """Add `sim drive` and `sim preview` to the drivelab command."""
-    sim = subparsers.add_parser("sim", help="the simulated car: drive the teacher, preview frames and paths")
+    """Add `sim drive`, `sim preview` and `sim record` to the drivelab command."""
+    sim = subparsers.add_parser(
+        "sim", help="the simulated car: drive the teacher, preview frames and paths, record sessions"
+    )
     sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     sim.set_defaults(func=lambda args: (sim.print_help(), 2)[1])
 
@@ -45,6 +48,10 @@ def add_commands(subparsers: Any) -> None:
     preview.add_argument("--json", action="store_true", help="print the written paths and figures as JSON")
     preview.set_defaults(func=_preview)
 
+    from drivelab.sim import record_cli  # standard library only at import, like this module
+
+    record_cli.add_command(sub, _common, _settings, _setup)
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", default="fast", help=SPEED_HELP + " (default fast)")
@@ -64,7 +71,7 @@ def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     from drivelab.sim.config import SimConfig
     from drivelab.sim.teacher import parse_speed
 
-    if args.laps < 1:
+    if args.laps is not None and args.laps < 1:
         raise ValueError("--laps must be at least 1")
     config = SimConfig(track=args.track, seed=args.seed, penalty_s=args.penalty_s)
     if args.no_effects:

@@ -3,7 +3,8 @@
 drivelab.core.errors.DrivelabError
 └── SimError
     ├── TrackError        a track file or spec is malformed, not closed, or overlaps itself
-    └── SimConfigError    a simulator, physics or camera parameter is out of range
+    ├── SimConfigError    a simulator, physics or camera parameter is out of range
+    └── RecordError       headless recording could not write its session (drivelab/sim/record.py)
 """
 
 from __future__ import annotations
@@ -21,3 +22,7 @@ class TrackError(SimError):
 
 class SimConfigError(SimError, ValueError):
     """A simulator, physics or camera parameter is out of its documented range."""
+
+
+class RecordError(SimError):
+    """Headless recording failed: the session folder exists, a write failed, or the model is unusable."""

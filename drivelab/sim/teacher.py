@@ -113,8 +113,17 @@ class Teacher:
         self.fixed_throttle = None
 
     def target_speed_m_s(self) -> float | None:
-        """The constant target (or the profile's cap), m/s; None while a fixed throttle drives instead."""
-        return None if self.fixed_throttle is not None else self.plan.speed
+        """The plan's constant target (or the profile's cap), m/s; in force unless a fixed throttle drives."""
+        return self.plan.speed
+
+    def set_constant_throttle(self, throttle: float | None) -> None:
+        """Steer at this constant throttle instead of the speed plan (None: the plan again); ConstantThrottle.
+
+        The car agent keeps it equal to the operator's throttle in teacher mode at "constant", so the
+        predictive option forward-simulates the throttle that is really applied."""
+        if throttle is not None and not (math.isfinite(throttle) and -1.0 <= throttle <= 1.0):
+            raise SimConfigError(f"throttle must be within [-1, 1], got {throttle!r}")
+        self.fixed_throttle = None if throttle is None else float(throttle)
 
     def _speed_profile(self, plan: SpeedPlan) -> np.ndarray:
         track = self.sim.track

@@ -1,7 +1,8 @@
 """The world's appearance as one texture atlas: the top-down floor and the four room walls, unrolled.
 
 Floor (top of the atlas, 1 cm per texel, north up): speckled linoleum with tile seams every 0.5 m, lamp pools,
-white edge tape along both track edges, a dashed yellow centre line and a white start/finish line. Walls
+white edge tape along both track edges, a dashed yellow centre line and the start tape across the track
+(`Track.tape`: blue floor-marking tape, 5 cm, on the start/finish line unless the track file moves it). Walls
 (below the floor, side by side in one strip, 2 cm per texel): a coloured wall per side with a dark skirting
 board, doors, windows and posters at seeded places, and a band of ceiling above. The renderer samples this
 atlas with one `cv2.remap` per frame, so anything drawn here appears in the camera image with the right
@@ -55,10 +56,12 @@ def _floor(track: Track, rng: np.random.Generator) -> np.ndarray:
     seams = (np.abs(((gx + 0.25) % 0.5) - 0.25) < 0.006) | (np.abs(((gy + 0.25) % 0.5) - 0.25) < 0.006)
     shade[seams] *= 0.82
     # Lamp pools: a few soft bright discs from ceiling lamps.
+    lamps = np.ones_like(shade)
     for _ in range(6):
         lx, ly = rng.uniform(r.xmin + 1, r.xmax - 1), rng.uniform(r.ymin + 1, r.ymax - 1)
         radius = rng.uniform(0.9, 1.6)
-        shade *= 1.0 + 0.18 * np.exp(-((gx - lx) ** 2 + (gy - ly) ** 2) / (2 * radius**2))
+        lamps *= 1.0 + 0.18 * np.exp(-((gx - lx) ** 2 + (gy - ly) ** 2) / (2 * radius**2))
+    shade *= lamps
     img = np.clip(base[None, None, :] * shade[..., None], 0, 255)
     # Track markings from the nearest-centreline grid (same 1 cm cells).
     nearest = track.nearest_index(gx, gy)
@@ -69,10 +72,13 @@ def _floor(track: Track, rng: np.random.Generator) -> np.ndarray:
     prog = (track.s[nearest] + dx * np.cos(hd) + dy * np.sin(hd)) % track.length
     tape = np.abs(np.abs(lat) - track.width / 2) < TAPE_WIDTH / 2
     dash = (np.abs(lat) < DASH_WIDTH / 2) & ((prog % DASH_PERIOD) < DASH_ON)
-    start = (np.minimum(prog, track.length - prog) < 0.025) & (np.abs(lat) < track.width / 2)
+    st = track.tape
+    along = np.abs(np.remainder(prog - st.progress + track.length / 2, track.length) - track.length / 2)
+    start = (along < st.width / 2) & (np.abs(lat) < track.width / 2 + TAPE_WIDTH / 2)  # over the edge tapes
     img[tape] = (236, 236, 230)
     img[dash] = (222, 188, 48)
-    img[start] = (240, 240, 240)
+    # Laid on top of the other markings; lit by the lamp pools like the floor (a detector must cope with it).
+    img[start] = np.clip(np.array(st.colour, np.float32) * lamps[start][:, None], 0, 255)
     out = img.astype(np.uint8)
     # A slight blur stands in for mip-mapping: distant floor texels are minified several times.
     return cv2.GaussianBlur(out, (3, 3), 0.7)

@@ -53,6 +53,19 @@ class Turn:
 
 
 @dataclass(frozen=True)
+class StartTape:
+    """The coloured tape laid across the track at the start/finish line: what a start-line detector sees.
+
+    Blue vinyl floor-marking tape, 50 mm wide: a colour labs mark floors with, far in hue from the white
+    edge tape, the yellow centre line and the grey floor (car_agent/detector.py looks for it by hue).
+    """
+
+    colour: tuple[int, int, int] = (28, 94, 196)  # RGB
+    width: float = 0.05  # m along the track
+    progress: float = 0.0  # m along the centreline of the tape's middle (0: the start/finish line)
+
+
+@dataclass(frozen=True)
 class Room:
     """The rectangle of room walls around the track, in track coordinates (m)."""
 
@@ -66,7 +79,13 @@ class Track:
     """A closed track: centreline samples every 1 cm, width, turns, room walls and a nearest-point grid."""
 
     def __init__(
-        self, name: str, width: float, segments: list[Segment], room_margin: float = 1.0, where: str = ""
+        self,
+        name: str,
+        width: float,
+        segments: list[Segment],
+        room_margin: float = 1.0,
+        where: str = "",
+        tape: StartTape | None = None,
     ) -> None:
         where = f"{where}: track {name!r}" if where else f"track {name!r}"
         if not (0.2 <= width <= 5.0):
@@ -82,6 +101,12 @@ class Track:
         self.length = float(sum(seg.length for seg in segments))
         self._sample(where)
         self._check_overlap(where)
+        self.tape = tape or StartTape()
+        if not 0.0 <= self.tape.progress < self.length:
+            raise TrackError(
+                f"{where}: 'start_tape.progress' must be within [0, {self.length:.3f}) m (the centreline "
+                f"length), got {self.tape.progress}"
+            )
         xs, ys = self.x, self.y
         pad = width / 2 + room_margin
         self.room = Room(
@@ -248,4 +273,8 @@ class Track:
                 segs.append({"type": "straight", "length": seg.length})
             else:
                 segs.append({"type": "arc", "radius": seg.radius, "angle_deg": math.degrees(seg.angle)})
-        return {"name": self.name, "width": self.width, "segments": segs}
+        spec: dict[str, Any] = {"name": self.name, "width": self.width, "segments": segs}
+        if self.tape != StartTape():
+            t = self.tape
+            spec["start_tape"] = {"colour": list(t.colour), "width": t.width, "progress": t.progress}
+        return spec

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 from tests.browser.browser_fixtures import (
@@ -83,11 +84,32 @@ def live_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveStack]:
 
 @pytest.fixture
 def stack(live_stack: LiveStack) -> LiveStack:
-    """The live stack with its car in a known state: armed, user mode, throttle 0, not recording."""
+    """The live stack with its car in a known state: armed, user mode, throttle 0, the teacher on its speed
+    plan, no target lap time, not recording."""
     car = live_stack.car()
     if car["recording"] is not None:
         live_stack.post(f"/api/sessions/{car['recording']['session_id']}/stop")
     live_stack.command({"kind": "arm"})
     live_stack.command({"kind": "set_mode", "mode": "user"})
     live_stack.command({"kind": "set_throttle", "throttle": 0.0})
+    live_stack.command({"kind": "set_pilot_options", "teacher_throttle": "speed_plan"})
+    httpx.delete(f"{live_stack.base_url}/api/cars/{live_stack.car_id}/target", headers=live_stack.headers)
     return live_stack
+
+
+@pytest.fixture(scope="module")
+def modules(chromium: Any, static_web: StaticServer) -> Iterator[Any]:
+    """One page on the dashboard's origin where `import('/js/...')` works (the page itself is a listing).
+
+    The modules under test are pure, so the tests of one file share it.
+    """
+    context = chromium.new_context()
+    page = context.new_page()
+    errors = PageErrors()
+    watch_page(page, errors)
+    page.goto(f"{static_web.url}/js/")
+    try:
+        yield page
+    finally:
+        context.close()
+    assert not errors.uncaught, f"uncaught exceptions in the page: {errors.uncaught}"

@@ -44,12 +44,12 @@ def wait_number(
     return number(card.get_by_test_id(testid))
 
 
-def save_docs_screenshot(page: Any, name: str) -> None:
-    """With DRIVELAB_SCREENSHOT_DIR set, save the page down to its help line as <dir>/<name>."""
+def save_docs_screenshot(page: Any, name: str, bottom_selector: str = ".help") -> None:
+    """With DRIVELAB_SCREENSHOT_DIR set, save the page down to `bottom_selector` as <dir>/<name>."""
     folder = os.environ.get("DRIVELAB_SCREENSHOT_DIR")
     if not folder:
         return
-    bottom = page.locator(".help").bounding_box()
+    bottom = page.locator(bottom_selector).bounding_box()
     assert bottom is not None
     clip = {
         "x": 0,
@@ -88,12 +88,18 @@ def test_operator_flow_live_frames_mode_recording_estop(page: Any, stack: LiveSt
     # Replaced frames do not pile up in memory: their Blob URLs are revoked.
     assert page.evaluate("u => fetch(u).then(() => 'alive', () => 'revoked')", first_src) == "revoked"
 
-    # Throttle, then teacher mode: the simulated expert drives and the car picks up speed.
-    card.get_by_test_id("throttle-slider").fill("0.4")
-    expect(card.get_by_test_id("command-status")).to_have_text("throttle: acked")
+    # Teacher mode: the simulated expert drives and the car picks up speed. The constant throttle acts only
+    # where it decides the throttle (the teacher at "constant"): disabled before, enabled after.
+    slider = card.get_by_test_id("throttle-slider")
+    expect(slider).to_be_disabled()
     card.get_by_role("combobox", name=f"Mode of {stack.car_id}").select_option("teacher")
     expect(card.get_by_test_id("command-status")).to_have_text("mode teacher: acked")
     expect(card.get_by_test_id("reported-mode")).to_have_text("teacher")
+    card.get_by_test_id("teacher-throttle").select_option("constant")
+    expect(card.get_by_test_id("command-status")).to_have_text("teacher throttle constant: acked")
+    expect(slider).to_be_enabled()
+    slider.fill("0.4")
+    expect(card.get_by_test_id("command-status")).to_have_text("throttle: acked")
     wait_number(page, card, "speed", ">", 0.1)
 
     # Recording: the button shows it is on and the frame count grows.
@@ -185,6 +191,13 @@ def test_rest_errors_are_shown_to_the_operator(page: Any, stack: LiveStack) -> N
     # The field goes back to what the car reports.
     expect(delay).to_have_value("0")
     assert stack.car()["artificial_delay_ms"] == 0
+    # A command the car refuses (pilot mode needs a model) comes back as a 409 with the car's reason.
+    card.get_by_role("combobox", name=f"Mode of {stack.car_id}").select_option("pilot")
+    refused = page.get_by_test_id("error-notice").filter(has_text=f"set_mode refused by {stack.car_id}")
+    expect(refused).to_be_visible()
+    expect(card.get_by_test_id("command-status")).to_contain_text("mode pilot failed")
+    expect(card.get_by_test_id("command-status")).to_contain_text("model")
+    assert stack.car()["mode"] != "pilot"
 
 
 def test_several_cars_get_one_card_each_and_estop_all_stops_every_one(page: Any, stack: LiveStack) -> None:

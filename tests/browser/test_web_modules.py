@@ -3,33 +3,14 @@
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
 from drivelab.core import viewer, wire
-from tests.browser.browser_fixtures import PageErrors, StaticServer, watch_page
+from tests.browser.browser_fixtures import StaticServer
 
 pytestmark = pytest.mark.browser
-
-
-@pytest.fixture(scope="module")
-def modules(chromium: Any, static_web: StaticServer) -> Iterator[Any]:
-    """One page on the dashboard's origin where `import('/js/...')` works (the page itself is a listing).
-
-    The modules under test are pure, so the tests share it.
-    """
-    context = chromium.new_context()
-    page = context.new_page()
-    errors = PageErrors()
-    watch_page(page, errors)
-    page.goto(f"{static_web.url}/js/")
-    try:
-        yield page
-    finally:
-        context.close()
-    assert not errors.uncaught, f"uncaught exceptions in the page: {errors.uncaught}"
 
 
 FRAME_JS = """
@@ -277,14 +258,26 @@ def test_arrow_keys_drive_unless_a_text_like_control_has_the_focus(modules: Any)
 
 JOBS_JS = """
 async () => {
-  const { formatEta, formatProgress } = await import('/js/jobs_panel.js');
+  const { formatEta, formatJobData, formatProgress } = await import('/js/jobs_panel.js');
+  const record = {
+    kind: 'record', status: 'running',
+    params: { laps: 3, seconds: null, mode: 'teacher', speed: 'fast', delay_ms: 0, track: 'tartu17' },
+    progress: { phase: 'recording', frames: 400, laps: 1, frames_per_s: 812.4 },
+  };
+  const train = {
+    kind: 'train', status: 'running',
+    params: { architecture: 'linear', label_shift_ms: 50, session_ids: ['s1', 's2'], tags: [] },
+    progress: { phase: 'loading' },
+  };
   return {
     eta: [formatEta(42.4), formatEta(65), formatEta(null), formatEta(-1)],
     progress: [
       formatProgress({ status: 'queued', queue_position: 0, progress: { phase: 'queued' } }),
       formatProgress({ status: 'running', progress: { phase: 'loading' } }),
       formatProgress({ status: 'running', progress: { phase: 'training', epoch: 3, max_epochs: 20 } }),
+      formatProgress(record),
     ],
+    data: [formatJobData(record), formatJobData(train)],
   };
 }
 """
@@ -294,5 +287,68 @@ def test_jobs_panel_formats_progress_and_eta(modules: Any) -> None:
     out = modules.evaluate(JOBS_JS)
     assert out == {
         "eta": ["42 s", "1 m 05 s", "–", "–"],
-        "progress": ["queued (#1)", "loading data…", "epoch 3 / 20"],
+        "progress": ["queued (#1)", "loading data…", "epoch 3 / 20", "400 frames, 1 lap (812 frames/s)"],
+        "data": ["record 3 laps, teacher, speed fast, delay 0 ms · tartu17", "linear, shift 50 ms · s1, s2"],
     }
+
+
+API_JS = """
+async (answers) => {
+  const { ApiClient } = await import('/js/api.js');
+  const seen = [];
+  const realFetch = globalThis.fetch;
+  globalThis.fetch = async (url, init) => {
+    seen.push(`${init.method} ${url}`);
+    const [status, body] = answers.shift();
+    return new Response(JSON.stringify(body), { status, headers: { "Content-Type": "application/json" } });
+  };
+  try {
+    const api = new ApiClient(() => "t");
+    try {
+      const result = await api.command("car-1", { kind: "load_model" });
+      return { ok: true, result, seen };
+    } catch (err) {
+      const { name, message, commandId, status } = err;
+      return { ok: false, name, message, commandId, status, seen };
+    }
+  } finally {
+    globalThis.fetch = realFetch;
+  }
+}
+"""
+
+
+def _cmd(status: str, detail: str | None = None) -> dict[str, Any]:
+    return {"command_id": "c1", "car_id": "car-1", "kind": "load_model", "status": status, "detail": detail,
+            "sent_at": 1.0, "finished_at": None}  # fmt: skip
+
+
+def test_a_pending_command_is_waited_for_until_the_car_acks_it(modules: Any) -> None:
+    out = modules.evaluate(API_JS, [[202, _cmd("pending")], [200, _cmd("pending")], [200, _cmd("acked")]])
+    assert out["ok"] and out["result"]["status"] == "acked"
+    assert out["seen"] == [
+        "POST /api/cars/car-1/commands",
+        "GET /api/cars/car-1/commands/c1?wait=4",
+        "GET /api/cars/car-1/commands/c1?wait=4",
+    ]
+    failed = modules.evaluate(API_JS, [[202, _cmd("pending")], [200, _cmd("failed", "sha256 mismatch")]])
+    assert not failed["ok"] and failed["message"] == "load_model failed: sha256 mismatch"
+    assert failed["commandId"] == "c1"
+
+
+def test_a_refused_or_unanswered_command_rejects_with_the_servers_words_and_its_id(modules: Any) -> None:
+    refused = modules.evaluate(
+        API_JS, [[409, {"detail": "load_model refused by car-1: busy", "command_id": "c7"}]]
+    )
+    assert (refused["ok"], refused["name"], refused["status"]) == (False, "ApiError", 409)
+    assert refused["message"] == "load_model refused by car-1: busy" and refused["commandId"] == "c7"
+    late = modules.evaluate(
+        API_JS, [[504, {"detail": "load_model: no ack from car-1 within 2 s", "command_id": "c8"}]]
+    )
+    assert (
+        late["status"] == 504
+        and late["message"].startswith("load_model: no ack")
+        and late["commandId"] == "c8"
+    )
+    gone = modules.evaluate(API_JS, [[409, {"detail": "car car-1 is not connected"}]])
+    assert gone["commandId"] is None and gone["message"].endswith("409 car car-1 is not connected")

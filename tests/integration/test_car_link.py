@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -52,6 +53,8 @@ def test_simulated_car_streams_teacher_labels_pose_and_latency(live_server: Any)
             ),
             what="car connected",
         )
+        track = httpx.get(f"{live_server.base_url}/api/cars/sim-7/track", headers=live_server.headers)
+        assert track.status_code == 200, track.text
         r = httpx.post(
             f"{live_server.base_url}/api/sessions", json={"car_id": "sim-7"}, headers=live_server.headers
         )
@@ -83,6 +86,15 @@ def test_simulated_car_streams_teacher_labels_pose_and_latency(live_server: Any)
     assert 0.04 < gaps[len(gaps) // 2] < 0.06  # 20 Hz on the car clock
     offsets = [f["wall_time"] - f["capture_time"] for f in frames]
     assert max(offsets) - min(offsets) < 0.05  # one clock-offset estimate maps car time to wall time
+    # The track outline for maps: the simulator's centreline every ~5 cm, in the frame the poses are in.
+    outline = track.json()
+    assert outline["name"] == "tartu17" and outline["width_m"] == 0.75
+    pts = outline["centreline"]
+    spacing = [math.dist(a, b) for a, b in itertools.pairwise([*pts, pts[0]])]
+    assert 300 <= len(pts) <= 400 and max(spacing) < 0.06  # the 17 m track
+    for f in frames:
+        x, y, _ = f["pose"]
+        assert min(math.dist((x, y), p) for p in pts) < outline["width_m"] / 2  # the car is on the track
 
 
 def test_commands_round_trip_with_acks(live_server: Any) -> None:
@@ -100,8 +112,14 @@ def test_commands_round_trip_with_acks(live_server: Any) -> None:
         assert (
             command(base, hdr, "car-c", {"kind": "set_delay", "artificial_delay_ms": 50})["status"] == "acked"
         )
-        refused = command(base, hdr, "car-c", {"kind": "set_mode", "mode": "pilot"})
-        assert refused["status"] == "failed" and "model" in (refused["detail"] or "")
+        refused = httpx.post(
+            f"{base}/api/cars/car-c/commands",
+            json={"kind": "set_mode", "mode": "pilot"},
+            headers=hdr,
+            timeout=10,
+        )
+        assert refused.status_code == 409 and "model" in refused.json()["detail"], refused.text
+        assert refused.json()["command_id"]
         assert command(base, hdr, "car-c", {"kind": "set_mode", "mode": "teacher"})["status"] == "acked"
         assert command(base, hdr, "car-c", {"kind": "arm"})["status"] == "acked"
         wait_until(lambda: backend.last().throttle > 0, what="driving")

@@ -7,7 +7,10 @@ WireCar; the job runs the real `drivelab train` subprocess (2 epochs on 100 fram
 from __future__ import annotations
 
 import asyncio
+import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -49,8 +52,9 @@ def sim_frames() -> list[dict[str, Any]]:
     return out
 
 
-def _record(server: LiveServer, frames: list[dict[str, Any]]) -> str:
-    """Record the frames through the car websocket into a stopped session; returns its id."""
+def _record(server: LiveServer, frames: list[dict[str, Any]], **meta: Any) -> str:
+    """Record the frames through the car websocket into a stopped session (with the operator's `meta`:
+    name, tags, speed_label); returns its id."""
 
     async def run() -> str:
         async with (
@@ -61,7 +65,7 @@ def _record(server: LiveServer, frames: list[dict[str, Any]]) -> str:
                 if (await client.get("/api/cars/sim-rec")).status_code == 200:
                     break
                 await asyncio.sleep(0.02)
-            r = await client.post("/api/sessions", json={"car_id": "sim-rec"})
+            r = await client.post("/api/sessions", json={"car_id": "sim-rec", **meta})
             assert r.status_code == 201, r.text
             sid = str(r.json()["session_id"])
             for seq, f in enumerate(frames):
@@ -178,3 +182,41 @@ def test_job_routes_need_the_operator_token(live_server: LiveServer) -> None:
     assert {"/api/jobs", "/api/jobs/{job_id}", "/api/jobs/{job_id}/log", "/api/jobs/{job_id}/cancel"} <= set(
         schema["paths"]
     )
+
+
+@pytest.mark.slow
+def test_a_session_tagged_slow_trains_through_a_job_and_evaluate_accepts_its_run(
+    live_server: LiveServer, sim_frames: list[dict[str, Any]]
+) -> None:
+    slow = _record(live_server, sim_frames, tags=["slow"])
+    fast = _record(live_server, sim_frames[:60], speed_label="fast")  # novel-speed data for evaluate
+    with httpx.Client(base_url=live_server.base_url, headers=live_server.headers, timeout=10) as client:
+        # untagged and unlabelled so far: nothing to select, and a run without a speed label
+        r = client.post("/api/jobs", json={"tags": ["wet"], "epochs": 2})
+        assert r.status_code == 422 and "tag 'wet'" in r.json()["detail"]
+        r = client.patch(f"/api/sessions/{slow}", json={"speed_label": "slow"})
+        assert r.status_code == 200 and r.json()["tags"] == ["slow"]
+        r = client.post("/api/jobs", json={"tags": ["slow"], "session_ids": [fast], "epochs": 2})
+        assert r.status_code == 422 and "disagree on their speed label" in r.json()["detail"], r.text
+        r = client.post("/api/jobs", json={"tags": ["slow"], "speed": "fast", "epochs": 2})
+        assert r.status_code == 422 and "sessions say otherwise" in r.json()["detail"], r.text
+
+        job = client.post("/api/jobs", json={"kind": "train", "tags": ["slow"], "epochs": 2, "seed": 1})
+        assert job.status_code == 201, job.text
+        params = job.json()["params"]
+        assert params["session_ids"] == [slow] and params["tags"] == ["slow"] and params["speed"] == "slow"
+        done = _poll(client, job.json()["job_id"], {"succeeded", "failed", "cancelled"}, timeout_s=120)[-1]
+        assert done["status"] == "succeeded", client.get(f"/api/jobs/{done['job_id']}/log").json()["text"]
+    run_dir = Path(done["result"]["run_dir"])
+    card = json.loads((run_dir / "card.json").read_text())
+    assert card["speed"] == "slow" and card["training_data_ids"] == [f"session:{slow}"]
+    fast_dir = live_server.data_dir / "sessions" / fast
+    out = subprocess.run(
+        [sys.executable, "-m", "drivelab", "evaluate", str(run_dir), "--data", f"fast={fast_dir}", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    speeds = {row["validation data speed"] for row in json.loads(out.stdout)["rows"]}
+    assert {"slow", "fast"} <= speeds, out.stdout  # same-speed (its validation fold) and novel-speed rows

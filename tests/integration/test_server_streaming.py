@@ -96,7 +96,8 @@ def test_commands_round_trip_with_acks(live_server: LiveServer) -> None:
             car.auto_ack = False
             t0 = time.monotonic()
             r = await client.post("/api/cars/car-b/commands", json={"kind": "arm"})
-            assert r.json()["status"] == "timeout" and time.monotonic() - t0 < 5
+            assert r.status_code == 504 and time.monotonic() - t0 < 5, r.text
+            assert r.json()["command_id"] == car.commands[-1].id and "no ack" in r.json()["detail"]
             assert (await client.post("/api/cars/nope/estop")).status_code == 409
             assert car.heartbeats >= 10  # ~10 Hz over the ~2 s above
 
@@ -195,3 +196,15 @@ def test_viewer_junk_is_ignored_and_estop_still_works(live_server: LiveServer) -
             await car.wait_command("estop")
 
     asyncio.run(run())
+
+
+def test_track_outline_is_404_for_unknown_cars_and_cars_without_one(live_server: LiveServer) -> None:
+    async def run() -> tuple[httpx.Response, httpx.Response]:
+        async with WireCar(live_server.car_url("car-t"), "car-t") as car:  # its hello has no outline
+            await car.wait_registered()
+            async with httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as c:
+                return await c.get("/api/cars/car-t/track"), await c.get("/api/cars/nobody/track")
+
+    no_outline, unknown = asyncio.run(run())
+    assert no_outline.status_code == 404 and "did not send a track outline" in no_outline.json()["detail"]
+    assert unknown.status_code == 404 and unknown.json()["detail"] == "no car nobody"

@@ -59,3 +59,20 @@ def test_up_runs_server_and_simulated_car_and_stops_both(tmp_path: Path) -> None
             proc.wait(10)
         if proc.stdout:
             proc.stdout.close()
+
+
+def test_up_on_a_busy_port_fails_with_the_port_and_no_url(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cmd = [sys.executable, "-m", "drivelab.cli", "up", "--port", str(port), "--data-dir", str(tmp_path)]
+        t0 = time.monotonic()
+        out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=60)
+        took = time.monotonic() - t0
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"port {port} on 127.0.0.1 is already in use" in out.stderr
+    assert f"--port {port + 1}" in out.stderr and f"make up PORT={port + 1}" in out.stderr
+    assert "http://" not in out.stdout + out.stderr and "token" not in out.stdout  # no URL, no token
+    assert not (tmp_path / "tokens.json").exists()  # nothing was set up
+    assert took < 30

@@ -199,7 +199,7 @@ def test_operator_commands_become_session_events(live_server: LiveServer) -> Non
             refused = await car.wait_command("set_delay")
             await car.send_raw(wire.encode_car_message(wire.Ack(command_id=refused.id, ok=False, error="no")))
             r = await answer
-            assert r.status_code == 200 and r.json()["status"] == "failed", r.text
+            assert r.status_code == 409 and r.json()["command_id"] == refused.id, r.text
             car.auto_ack = True
 
             # Server-made events are made durable by the commit loop (not by the command's answer): the

@@ -382,6 +382,10 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
             # Batch laps (`drive_laps`, `drivelab sim drive`) run through the car's own drive loop and its
             # delay pipeline, so the simulator measures the loop a real car runs, not a copy of it.
             Allow("drivelab.sim", "car_agent.drive", lazy_only=False),
+            # Headless recording (`drivelab sim record`) stores what a live car sends: the car's mode pilot
+            # (teacher labels, ONNX models), frame header and JPEG encoder, not a copy of them.
+            Allow("drivelab.sim.record", "car_agent.frames", lazy_only=False),
+            Allow("drivelab.sim.record", "car_agent.pilots", lazy_only=False),
         ),
     ),
     (

@@ -3,13 +3,18 @@
 // Errors:
 //   ApiError          any failed call: HTTP error, network failure, or a command the car did not ack
 //   └── AuthError     the server answered 401: the token is missing or wrong
+//
+// Car commands (docs/protocol.md, REST commands): 200 acked; 202 pending (a model load), settled later and
+// read with GET .../commands/{id}?wait=; 409 refused by the car (or the car is not connected); 504 no ack in
+// time. Errors have one shape, {"detail", "errors"?, "command_id"?}; a command's error keeps its id.
 
 export class ApiError extends Error {
-  constructor(message, { status = null, detail = null } = {}) {
+  constructor(message, { status = null, detail = null, commandId = null } = {}) {
     super(message);
     this.name = "ApiError";
     this.status = status;
     this.detail = detail;
+    this.commandId = commandId;
   }
 }
 
@@ -21,6 +26,9 @@ export class AuthError extends ApiError {
 }
 
 const DEFAULT_TIMEOUT_MS = 5000;
+const carPath = (carId) => `/api/cars/${encodeURIComponent(carId)}`;
+const COMMAND_WAIT_S = 4; // one long-poll of a pending command, under DEFAULT_TIMEOUT_MS
+const COMMAND_MAX_WAIT_MS = 10 * 60 * 1000; // a pending command is given up on after this (the server times out first)
 
 /** Pull a readable message out of a FastAPI error body ({"detail": "..."} or a validation list). */
 function describeErrorBody(body) {
@@ -71,7 +79,12 @@ export class ApiClient {
     if (!response.ok) {
       const detail = describeErrorBody(parsed) || text.slice(0, 200) || response.statusText;
       const ErrorClass = response.status === 401 ? AuthError : ApiError;
-      throw new ErrorClass(`${method} ${path}: ${response.status} ${detail}`, { status: response.status, detail });
+      const commandId = parsed && typeof parsed.command_id === "string" ? parsed.command_id : null;
+      throw new ErrorClass(`${method} ${path}: ${response.status} ${detail}`, {
+        status: response.status,
+        detail,
+        commandId,
+      });
     }
     return parsed;
   }
@@ -80,15 +93,91 @@ export class ApiClient {
     return this.request("GET", "/api/cars");
   }
 
-  /** Send a car command and require the car's ack; rejects when it failed or timed out. */
-  async command(carId, body) {
-    const result = await this.request("POST", `/api/cars/${encodeURIComponent(carId)}/commands`, body);
-    return requireAcked(body.kind, result);
+  /** Send a car command and require the car's ack; rejects when it was refused, timed out or failed later. */
+  command(carId, body) {
+    return this.sendCommand(carId, body.kind, `/api/cars/${encodeURIComponent(carId)}/commands`, body);
   }
 
-  async estop(carId) {
-    const result = await this.request("POST", `/api/cars/${encodeURIComponent(carId)}/estop`);
-    return requireAcked("estop", result);
+  estop(carId) {
+    return this.sendCommand(carId, "estop", `/api/cars/${encodeURIComponent(carId)}/estop`);
+  }
+
+  /** POST a command; a refusal (409 with a command id) or a missing ack (504) rejects with the server's
+   * words; a pending one (202) is waited for until it settles. Resolves with the acked CommandPublic. */
+  async sendCommand(carId, kind, path, body = undefined) {
+    let result;
+    try {
+      result = await this.request("POST", path, body);
+    } catch (err) {
+      if (err instanceof ApiError && err.commandId) {
+        throw new ApiError(err.detail, { status: err.status, detail: err.detail, commandId: err.commandId });
+      }
+      throw err;
+    }
+    if (result && result.status === "pending") return this.waitCommand(carId, kind, result.command_id);
+    return requireAcked(kind, result);
+  }
+
+  /** Long-poll a pending command (e.g. a model load) until it settles; rejects unless the car acked it. */
+  async waitCommand(carId, kind, commandId) {
+    const path = `/api/cars/${encodeURIComponent(carId)}/commands/${encodeURIComponent(commandId)}`;
+    const deadline = Date.now() + COMMAND_MAX_WAIT_MS;
+    let result;
+    do {
+      result = await this.request("GET", `${path}?wait=${COMMAND_WAIT_S}`);
+    } while (result && result.status === "pending" && Date.now() < deadline);
+    return requireAcked(kind, result);
+  }
+
+  // ---- laps, infractions, erase (docs/laps.md) ----
+
+  /** The car's live LapTable (its recording session's laps while it records). */
+  carLaps(carId) {
+    return this.request("GET", `${carPath(carId)}/laps`);
+  }
+
+  /** The operator's lap crossing, now (at the car's latest frame); resolves with the car's LapTable. */
+  operatorLap(carId) {
+    return this.request("POST", `${carPath(carId)}/laps`, {});
+  }
+
+  /** The operator's infraction, now (at the car's latest frame and position); resolves with the LapTable. */
+  operatorInfraction(carId, detail = "operator") {
+    return this.request("POST", `${carPath(carId)}/infractions`, { detail });
+  }
+
+  rejectLastLap(carId, reason = "") {
+    return this.request("POST", `${carPath(carId)}/laps/last/reject`, { reason });
+  }
+
+  splitLastLap(carId) {
+    return this.request("POST", `${carPath(carId)}/laps/last/split`, {});
+  }
+
+  /** Mark the recording car's last `seconds` deleted; resolves with ErasePublic (its `ranges` undo it). */
+  eraseLast(carId, seconds = 5) {
+    return this.request("POST", `${carPath(carId)}/erase-last`, { seconds });
+  }
+
+  /** Take deletion marks of [start, stop) index ranges back (the Undo of an erase). */
+  restoreFrames(sessionId, ranges) {
+    return this.request("POST", `/api/sessions/${encodeURIComponent(sessionId)}/frames/restore`, { ranges });
+  }
+
+  // ---- track and target lap time ----
+
+  /** The car's TrackOutline; rejects with status 404 when its backend has none (a real car). */
+  carTrack(carId) {
+    return this.request("GET", `${carPath(carId)}/track`);
+  }
+
+  /** Hold a target lap time (s); resolves with TargetPublic. */
+  setTargetLapTime(carId, lapTimeS) {
+    return this.request("PUT", `${carPath(carId)}/target`, { lap_time_s: lapTimeS });
+  }
+
+  clearTarget(carId) {
+    return this.request("DELETE", `${carPath(carId)}/target`);
   }
 
   startSession(carId) {
@@ -117,10 +206,14 @@ export class ApiClient {
   }
 }
 
-/** A command result {command_id, status, detail} must say "acked"; anything else is an ApiError. */
+/** A command result (CommandPublic) must say "acked"; anything else (failed, timeout, still pending) is an
+ * ApiError carrying the command id. */
 export function requireAcked(kind, result) {
   if (result && result.status === "acked") return result;
   const status = result && result.status ? result.status : "no result";
   const detail = result && result.detail ? `: ${result.detail}` : "";
-  throw new ApiError(`${kind} ${status}${detail}`, { detail: result ? result.detail : null });
+  throw new ApiError(`${kind} ${status}${detail}`, {
+    detail: result ? result.detail : null,
+    commandId: result ? result.command_id : null,
+  });
 }

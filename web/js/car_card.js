@@ -1,7 +1,11 @@
 // One card per car: live camera, telemetry bars and chart, operator controls, e-stop.
 
-import { RollingChart } from "./chart.js";
+import { RollingChart, renderLegend } from "./chart.js";
 import { releaseFocusAfterPointer } from "./driving.js";
+import { LapPanel } from "./lap_panel.js";
+import { RecIndicator } from "./rec_indicator.js";
+import { SpeedControls } from "./speed_controls.js";
+import { TrackMap } from "./track_map.js";
 
 /** A number with fixed digits ("–" when unknown); never "-0.00". */
 function fmt(v, digits = 2) {
@@ -28,7 +32,10 @@ function setBar(bar, value) {
 
 /**
  * actions: command(carId, body) -> Promise, estop(carId) -> Promise, toggleRecording(carId, recording) -> Promise,
- * selectDriveTarget(carId). Each promise rejects with an Error whose message the card shows.
+ * selectDriveTarget(carId), getSession(sessionId) -> Promise<SessionPublic> (for the REC badge's start time),
+ * rest(method, ...args) -> Promise (an ApiClient method; a failure is shown as a red notice),
+ * track(carId) -> Promise<TrackOutline> (no notice: a 404 is the card's to explain), notify(text) (a red notice).
+ * Each promise rejects with an Error whose message the card shows.
  */
 const MAX_EVENTS_SHOWN = 8;
 
@@ -56,6 +63,19 @@ export class CarCard {
     this.el.estop.setAttribute("aria-label", `Emergency stop ${carId}`);
     this.el.mode.setAttribute("aria-label", `Mode of ${carId}`);
     this.chart = new RollingChart(this.el.chart);
+    renderLegend(this.el["chart-legend"]);
+    this.rec = new RecIndicator(this.el.rec, this.el["rec-elapsed"], (id) => this.actions.getSession(id));
+    const setStatus = (text, level) => this.setStatus(text, level);
+    this.laps = new LapPanel(this.el, carId, actions.rest, setStatus);
+    this.speed = new SpeedControls(this.el, carId, {
+      send: (control, body, what) => this.send(control, body, what),
+      isFree: (control, node) => !this.busy.has(control) && document.activeElement !== node,
+      rest: actions.rest,
+      setStatus,
+    });
+    this.map = new TrackMap(this.el["track-map"], this.el["track-caption"]);
+    this.trackFor = null; // the car.track whose outline was asked for (null: ask when the car connects)
+    this.trackLoading = false;
     this.car = null;
     this.busy = new Set(); // controls with a command in flight: not overwritten by server state
     this.lastChartSeq = -1;
@@ -156,7 +176,11 @@ export class CarCard {
 
   /** Apply the server's CarPublic state. */
   updateCar(car) {
+    const wasConnected = this.car ? this.car.connected : false;
     this.car = car;
+    if (car.connected && (!wasConnected || car.track !== this.trackFor)) this.loadTrack(car);
+    else if (!car.connected && this.trackFor === null) this.el["track-caption"].textContent = "car offline: no track yet";
+    this.laps.updateCar(car);
     const { el } = this;
     el.backend.textContent = car.backend ? car.backend : "";
     el.link.textContent = car.connected ? "car online" : "car offline";
@@ -184,6 +208,7 @@ export class CarCard {
     if (car.fps !== null && car.fps !== undefined) el.fps.textContent = fmt(car.fps, 1);
     if (car.latency_ms !== null && car.latency_ms !== undefined) el.latency.textContent = fmt(car.latency_ms, 0);
     el["reported-mode"].textContent = car.mode || "–";
+    this.rec.update(car.recording);
     this.syncControls();
   }
 
@@ -207,7 +232,35 @@ export class CarCard {
     el.record.textContent = recording ? "Stop recording" : "Record";
     if (recording && typeof recording.frames === "number") el["record-frames"].textContent = String(recording.frames);
     const disabled = !car.connected;
-    for (const control of [el.mode, el.throttle, el.delay, el.trim, el.arm, el.reset]) control.disabled = disabled;
+    for (const control of [el.mode, el.delay, el.trim, el.arm, el.reset]) control.disabled = disabled;
+    this.speed.sync(car); // the throttle slider, teacher speed and throttle, max throttle, target lap time
+  }
+
+  /** The car's track outline for the map; a car without one (404) gets lap progress instead. */
+  async loadTrack(car) {
+    if (this.trackLoading) return;
+    this.trackLoading = true;
+    this.trackFor = car.track;
+    try {
+      this.map.setOutline(await this.actions.track(this.carId));
+    } catch (err) {
+      if (err.status === 404) this.map.setNoOutline(`${this.carId} sent no track outline (${err.detail})`);
+      else {
+        this.actions.notify(err.message);
+        this.map.setNoOutline(`the track could not be loaded (${err.message})`);
+        this.trackFor = null; // try again when the car reconnects
+      }
+    } finally {
+      this.trackLoading = false;
+    }
+  }
+
+  /** A lap-table hotkey (L, I, E) for this car. */
+  hotkey(action) {
+    if (action === "lap") return this.laps.lap();
+    if (action === "infraction") return this.laps.infraction();
+    if (action === "erase") return this.laps.erase();
+    return null;
   }
 
   /** Show the telemetry of a live frame's header (the car's frame header plus fps and recording count). */
@@ -228,16 +281,20 @@ export class CarCard {
     if (typeof t.fps === "number") el.fps.textContent = fmt(t.fps, 1);
     if (typeof t.latency_ms === "number") el.latency.textContent = fmt(t.latency_ms, 0);
     if (typeof t.recording_frames === "number") el["record-frames"].textContent = String(t.recording_frames);
+    this.rec.frame(t.server_time);
     if (typeof t.boot_id === "string" && t.boot_id !== this.lastBoot) {
       // A new car process counts frames from 1 again: without this the chart froze until seq caught up.
       this.lastBoot = t.boot_id;
       this.lastChartSeq = -1;
       this.chart.clear();
+      this.map.reset();
     }
+    this.map.frame(t);
     if (Number.isInteger(t.seq) && t.seq > this.lastChartSeq) {
       this.lastChartSeq = t.seq;
       this.el.chart.dataset.lastSeq = String(t.seq); // what the chart shows last (tests read it)
-      this.chart.push({ steering: t.steering, pilot_steering: t.pilot_steering, label: t.label, throttle: t.throttle });
+      const sample = { steering: t.steering, pilot_steering: t.pilot_steering, label: t.label, throttle: t.throttle };
+      this.chart.push(sample, t.capture_time);
     }
   }
 
@@ -249,6 +306,8 @@ export class CarCard {
     const log = this.el["event-log"];
     log.prepend(item);
     while (log.children.length > MAX_EVENTS_SHOWN) log.lastElementChild.remove();
+    this.laps.event(ev);
+    this.map.event(ev);
   }
 
   /** Show a live frame. While the previous JPEG is still decoding only the newest one waits (slow tab skips). */

@@ -21,7 +21,23 @@ export function formatProgress(job) {
   const p = job.progress || {};
   if (job.status === "queued") return job.queue_position === null ? "queued" : `queued (#${job.queue_position + 1})`;
   if (Number.isInteger(p.epoch)) return `epoch ${p.epoch} / ${p.max_epochs ?? "?"}`;
+  if (job.kind === "record" && Number.isInteger(p.frames)) {
+    const laps = p.laps ?? 0;
+    return `${p.frames} frames, ${laps} lap${laps === 1 ? "" : "s"}` + (typeof p.frames_per_s === "number" ? ` (${Math.round(p.frames_per_s)} frames/s)` : "");
+  }
   return p.phase === "loading" ? "loading data…" : p.phase || "–";
+}
+
+/** What a job works on, in one line: a training run's data, or a recording's plan. */
+export function formatJobData(job) {
+  const p = job.params;
+  if (job.kind === "record") {
+    const length = p.laps != null ? `${p.laps} laps` : `${p.seconds} s`;
+    return `record ${length}, ${p.mode}, speed ${p.speed}, delay ${p.delay_ms} ms · ${p.track}`;
+  }
+  const data = p.session_ids.length ? p.session_ids.join(", ") : "";
+  const tags = (p.tags || []).length ? ` tags ${p.tags.join(",")}` : "";
+  return `${p.architecture}, shift ${p.label_shift_ms} ms · ${data}${tags}`;
 }
 
 export class JobsPanel {
@@ -171,13 +187,15 @@ export class JobsPanel {
     const p = job.progress || {};
     row.job = job;
     c.job.textContent = job.job_id;
-    c.data.textContent = `${job.params.architecture}, shift ${job.params.label_shift_ms} ms · ${job.params.session_ids.join(", ")}`;
+    c.data.textContent = formatJobData(job);
     c.status.textContent = job.status;
     c.status.dataset.state = job.status;
     c.progress.textContent = formatProgress(job);
     c["val-loss"].textContent = typeof p.val_loss === "number" ? p.val_loss.toFixed(4) : "–";
     c.eta.textContent = ACTIVE.has(job.status) ? formatEta(p.eta_s) : "–";
-    if (job.status === "succeeded" && job.result) c.outcome.textContent = `model ${job.result.model_id}`;
+    if (job.status === "succeeded" && job.result) {
+      c.outcome.textContent = job.kind === "record" ? `session ${job.result.session_id}` : `model ${job.result.model_id}`;
+    }
     else c.outcome.textContent = job.error || "";
     row.cancel_.hidden = !ACTIVE.has(job.status);
   }

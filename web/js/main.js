@@ -4,8 +4,10 @@ import { ApiClient, AuthError } from "./api.js";
 import { TokenPrompt, TokenStore } from "./auth.js";
 import { CarCard } from "./car_card.js";
 import { DriveController, releaseFocusAfterPointer } from "./driving.js";
+import { installHotkeys } from "./hotkeys.js";
 import { JobsPanel } from "./jobs_panel.js";
 import { Notices } from "./notices.js";
+import { getSession } from "./sessions_api.js";
 import { driveMessage, estopMessage } from "./protocol.js";
 import { ViewerConnection } from "./viewer.js";
 
@@ -55,6 +57,7 @@ class Dashboard {
     $("estop-all").addEventListener("click", () => this.estopAll("button"));
     $("change-token").addEventListener("click", () => this.askForToken(""));
     this.driving.start();
+    installHotkeys((action) => this.hotkey(action));
     if (this.tokens.get()) {
       this.viewer.start();
       this.jobs.start();
@@ -133,6 +136,10 @@ class Dashboard {
     return {
       command: (carId, body) => this.run(() => this.api.command(carId, body)),
       estop: (carId) => this.estop(carId, "button"),
+      getSession: (sessionId) => this.run(() => getSession(this.api, sessionId)),
+      rest: (method, ...args) => this.run(() => this.api[method](...args)),
+      track: (carId) => this.api.carTrack(carId),
+      notify: (text) => this.notices.error(text),
       toggleRecording: async (carId, recording) => {
         const result = await this.run(() =>
           recording ? this.api.stopSession(recording.session_id) : this.api.startSession(carId),
@@ -145,6 +152,16 @@ class Dashboard {
         for (const [id, card] of this.cards) card.setDriveTarget(id === carId);
       },
     };
+  }
+
+  /** A lap-table hotkey (L, I, E): for the selected car, the one the keyboard drives. */
+  hotkey(action) {
+    const card = this.driveTarget === null ? null : this.cards.get(this.driveTarget);
+    if (!card) {
+      this.notices.info(`${action}: no car selected`);
+      return;
+    }
+    card.hotkey(action);
   }
 
   /** Run a REST call; errors are shown to the operator, then passed on to the caller. */

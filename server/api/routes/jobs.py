@@ -6,10 +6,19 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, HTTPException, Query, status
 
-from server.db import DELETED, RECORDING
+from drivelab.core.artifact import ArtifactError, read_artifact
+from server.db import DELETED, INTERRUPTED, RECORDING, STOPPED, SessionRow
 from server.deps import DbDep, JobsDep, Operator
 from server.jobs import JobNotActive, JobNotFound
-from server.models import ERROR_RESPONSES, JobLog, JobPublic, TrainJobCreate
+from server.models import (
+    ERROR_RESPONSES,
+    MAX_JOB_SESSIONS,
+    JobCreate,
+    JobLog,
+    JobPublic,
+    RecordJobCreate,
+    TrainJobCreate,
+)
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], dependencies=Operator, responses=ERROR_RESPONSES)
 
@@ -22,6 +31,14 @@ _EXAMPLES: dict[str, Any] = {
             "architecture": "linear",
             "label_shift_ms": 50,
         },
+    },
+    "tagged": {
+        "summary": "every stopped session tagged slow (the run's card gets their speed label)",
+        "value": {"kind": "train", "tags": ["slow"], "architecture": "linear", "label_shift_ms": 0},
+    },
+    "record": {
+        "summary": "record 10 laps of the teacher at the fast regime (virtual time)",
+        "value": {"kind": "record", "laps": 10, "speed": "fast", "tags": ["fast"], "speed_label": "fast"},
     },
     "conv3d": {
         "summary": "3-frame 3D CNN, top 60 rows cropped, 20 epochs at most",
@@ -44,14 +61,50 @@ def _not_found(exc: JobNotFound) -> HTTPException:
 def create_job(
     jobs: JobsDep,
     db: DbDep,
-    body: Annotated[TrainJobCreate, Body(openapi_examples=_EXAMPLES)],
+    body: Annotated[JobCreate, Body(openapi_examples=_EXAMPLES)],
 ) -> JobPublic:
-    """Queue a training run on stopped recording sessions of this server; returns the queued job.
+    """Queue a job; returns it queued. `train` (the default kind): a training run on stopped recording
+    sessions of this server, writing a model artifact (model.onnx + card.json) into <data dir>/runs/<job
+    id>/. `record`: a headless recording of the simulated car in virtual time into a new session, registered
+    when the job ends (docs/recording.md).
 
-    Jobs run one at a time by default (DRIVELAB_JOB_CONCURRENCY), first in first out; each run writes a
-    model artifact (model.onnx + card.json) into <data dir>/runs/<job id>/.
+    Jobs run one at a time by default (DRIVELAB_JOB_CONCURRENCY), first in first out.
     """
-    paths = []
+    if isinstance(body, RecordJobCreate):
+        return jobs.public(jobs.submit_record(body, _record_model(db, body)))
+    rows = _train_sessions(db, body)
+    speed = _run_speed(rows, body.speed)
+    body = body.model_copy(update={"session_ids": [r.id for r in rows], "speed": speed})
+    return jobs.public(jobs.submit(body, [r.path for r in rows]))
+
+
+def _record_model(db: DbDep, body: RecordJobCreate) -> str | None:
+    """The model artifact folder a record job drives with: that of a succeeded training job (else 422)."""
+    if body.model_job_id is None:
+        return None
+    job = db.get_job(body.model_job_id)
+    if job is None or job.kind != "train":
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, f"model_job_id: no training job {body.model_job_id}"
+        )
+    if job.status != "succeeded":
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"model_job_id: job {body.model_job_id} is {job.status}, it has no model",
+        )
+    try:
+        read_artifact(job.run_dir)
+    except ArtifactError as exc:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, f"model_job_id: job {body.model_job_id}: {exc}"
+        ) from exc
+    return job.run_dir
+
+
+def _train_sessions(db: DbDep, body: TrainJobCreate) -> list[SessionRow]:
+    """The sessions a training job names: its ids in the order given, then those its tags and speed label
+    select (stopped or interrupted, with frames), oldest first."""
+    rows = []
     for sid in body.session_ids:
         row = db.get_session(sid)
         if row is None or row.status == DELETED:
@@ -60,8 +113,52 @@ def create_job(
             raise HTTPException(status.HTTP_409_CONFLICT, f"session {sid} is still recording: stop it first")
         if row.frame_count == 0:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"session {sid} has no frames")
-        paths.append(row.path)
-    return jobs.public(jobs.submit(body, paths))
+        rows.append(row)
+    if body.tags or body.speed_label is not None:
+        found = db.list_sessions(
+            tags=body.tags, speed_label=body.speed_label, statuses=(STOPPED, INTERRUPTED)
+        )
+        chosen = sorted((r for r in found if r.frame_count > 0), key=lambda r: r.started_at)
+        if not chosen:
+            wanted = [f"tag {t!r}" for t in body.tags] + (
+                [f"speed label {body.speed_label!r}"] if body.speed_label else []
+            )
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"no stopped session with frames carries {' and '.join(wanted)}",
+            )
+        named = {r.id for r in rows}
+        rows += [r for r in chosen if r.id not in named]
+    if len(rows) > MAX_JOB_SESSIONS:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"{len(rows)} sessions selected; a job trains on at most {MAX_JOB_SESSIONS}",
+        )
+    return rows
+
+
+def _run_speed(rows: list[SessionRow], given: str | None) -> str | None:
+    """The run's speed label from its sessions' (the trainer checks the same in session.json): the one
+    they agree on, or `given` when none contradicts it; 422 rather than a guess."""
+    labels = {r.id: r.speed_label for r in rows}
+    if given is not None:
+        other = {sid: lab for sid, lab in labels.items() if lab is not None and lab != given}
+        if other:
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"speed {given!r}, but sessions say otherwise: {other}; fix their speed_label or train "
+                "them apart",
+            )
+        return given
+    distinct = set(labels.values())
+    if len(distinct) > 1:
+        listed = ", ".join(f"{sid}: {'none' if lab is None else repr(lab)}" for sid, lab in labels.items())
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"the sessions disagree on their speed label ({listed}); the run's card needs one: select "
+            "sessions of one speed (speed_label), label them (PATCH /api/sessions/{id}), or give speed",
+        )
+    return distinct.pop() if distinct else None
 
 
 @router.get("", response_model=list[JobPublic])

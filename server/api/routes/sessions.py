@@ -7,12 +7,15 @@ from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 
 from drivelab.core import recording as rec
-from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.events import Event, EventKind, EventSource, to_ranges
+from drivelab.core.recording import SessionLabels
 from server.db import DELETED, SessionRow
 from server.deps import DbDep, HubDep, Operator, ReadersDep, RecorderDep
+from server.frame_times import FrameTimes
+from server.mark_counts import deleted_count
 from server.models import (
     ERROR_RESPONSES,
     EventPage,
@@ -22,6 +25,9 @@ from server.models import (
     FramePage,
     SessionCreate,
     SessionPublic,
+    SessionUpdate,
+    SpeedLabel,
+    Tag,
     TrashPurge,
     TrashPurged,
     frame_public,
@@ -41,10 +47,10 @@ def _row(db: DbDep, session_id: str, *, deleted_ok: bool = False) -> SessionRow:
 
 
 def _public(row: SessionRow, recorder: RecorderDep) -> SessionPublic:
+    """The row's public view with live and deleted frame counts (reads the session's marks: a thread's)."""
     active = recorder.active.get(row.car_id)
-    if active is not None and active.session_id == row.id:
-        return SessionPublic.from_row(row, frame_count=active.frames)
-    return SessionPublic.from_row(row)
+    frames = active.frames if active is not None and active.session_id == row.id else row.frame_count
+    return SessionPublic.from_row(row, frame_count=frames, deleted_frames=deleted_count(row.path, frames))
 
 
 @router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED)
@@ -53,8 +59,11 @@ async def start_session(body: SessionCreate, hub: HubDep, recorder: RecorderDep)
     link = hub.cars.get(body.car_id)
     if link is None or not link.connected:
         raise HTTPException(status.HTTP_409_CONFLICT, f"car {body.car_id} is not connected")
+    labels = SessionLabels(
+        name=body.name, notes=body.notes, tags=tuple(body.tags), speed_label=body.speed_label
+    )
     try:
-        row = await recorder.start(body.car_id, link.state)
+        row = await recorder.start(body.car_id, link.state, track=link.track, labels=labels)
     except AlreadyRecording as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     hub.notify_recording(body.car_id, row.id, True)
@@ -79,20 +88,41 @@ async def stop_session(session_id: str, hub: HubDep, recorder: RecorderDep) -> S
     except NotRecording as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     hub.notify_recording(row.car_id, row.id, False)
-    return SessionPublic.from_row(row)
+    return await asyncio.to_thread(_public, row, recorder)
 
 
 @router.get("", response_model=list[SessionPublic])
 def list_sessions(
-    db: DbDep, recorder: RecorderDep, car_id: str | None = None, include_deleted: bool = False
+    db: DbDep,
+    recorder: RecorderDep,
+    car_id: str | None = None,
+    include_deleted: bool = False,
+    tag: Annotated[
+        list[Tag] | None, Query(description="only sessions carrying every one of these tags (repeat it)")
+    ] = None,
+    speed_label: Annotated[SpeedLabel | None, Query(description="only sessions of this speed label")] = None,
 ) -> list[SessionPublic]:
-    """Sessions, newest first."""
-    return [_public(r, recorder) for r in db.list_sessions(car_id=car_id, include_deleted=include_deleted)]
+    """Sessions, newest first; filtered by car, tags (all of them) and speed label."""
+    rows = db.list_sessions(
+        car_id=car_id, include_deleted=include_deleted, tags=tag or (), speed_label=speed_label
+    )
+    return [_public(r, recorder) for r in rows]
 
 
 @router.get("/{session_id}", response_model=SessionPublic)
 def get_session(session_id: str, db: DbDep, recorder: RecorderDep) -> SessionPublic:
     return _public(_row(db, session_id, deleted_ok=True), recorder)
+
+
+@router.patch("/{session_id}", response_model=SessionPublic)
+async def edit_session(session_id: str, body: SessionUpdate, recorder: RecorderDep) -> SessionPublic:
+    """Edit the operator's metadata (name, notes, tags, speed label) of a session, recording or not:
+    session.json is replaced atomically, then the database row. Fields left out keep their value."""
+    try:
+        row = await recorder.edit_meta(session_id, **body.changes())
+    except SessionMissing as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
+    return await asyncio.to_thread(_public, row, recorder)
 
 
 @contextmanager
@@ -177,31 +207,62 @@ def list_events(
 
 @router.post("/{session_id}/frames/delete", response_model=FrameMarksPublic)
 async def delete_frames(
-    session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+    session_id: str,
+    body: FrameMarks,
+    request: Request,
+    db: DbDep,
+    readers: ReadersDep,
+    recorder: RecorderDep,
 ) -> FrameMarksPublic:
-    """Mark frames deleted (restorable: the data stays; POST .../frames/restore undoes it). The mark is a
-    durable `delete` event of the session when this answers."""
-    return await _marks(EventKind.DELETE, session_id, body, db, readers, recorder)
+    """Mark frames deleted (restorable: the data stays; POST .../frames/restore undoes it) by index, index
+    range or capture-time range. The mark is a durable `delete` event of the session when this answers."""
+    return await _marks(
+        EventKind.DELETE, session_id, body, request.app.state.frame_times, db, readers, recorder
+    )
 
 
 @router.post("/{session_id}/frames/restore", response_model=FrameMarksPublic)
 async def restore_frames(
-    session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+    session_id: str,
+    body: FrameMarks,
+    request: Request,
+    db: DbDep,
+    readers: ReadersDep,
+    recorder: RecorderDep,
 ) -> FrameMarksPublic:
-    """Take deletion marks back (a durable `restore` event)."""
-    return await _marks(EventKind.RESTORE, session_id, body, db, readers, recorder)
+    """Take deletion marks back (a durable `restore` event), by index, index range or capture-time range."""
+    return await _marks(
+        EventKind.RESTORE, session_id, body, request.app.state.frame_times, db, readers, recorder
+    )
 
 
 async def _marks(
-    kind: EventKind, session_id: str, body: FrameMarks, db: DbDep, readers: ReadersDep, recorder: RecorderDep
+    kind: EventKind,
+    session_id: str,
+    body: FrameMarks,
+    frame_times: FrameTimes,
+    db: DbDep,
+    readers: ReadersDep,
+    recorder: RecorderDep,
 ) -> FrameMarksPublic:
     row = await asyncio.to_thread(_row, db, session_id)
 
     def events() -> list[Event]:
         with _reader(db, readers, session_id) as r:
-            return rec.mark_events(kind, body.indexes, len(r), ranges=body.ranges)
+            ranges = list(body.ranges)
+            if body.time_ranges:  # capture times (car clock), never frame indexes: see server.frame_times
+                with frame_times.use(r) as frames:
+                    timed = [frames.in_times(a, b, body.segment) for a, b in body.time_ranges]
+                ranges += to_ranges(i for span in timed for i in span)
+                if not ranges and not body.indexes:
+                    return []  # no frame was captured in those times: nothing to mark
+            times = ", ".join(f"[{a}, {b})" for a, b in body.time_ranges)
+            detail = f"capture times {times}" if times else ""
+            return rec.mark_events(kind, body.indexes, len(r), ranges=ranges, detail=detail[:1000])
 
-    await recorder.add_events(row, await asyncio.to_thread(events))
+    marks = await asyncio.to_thread(events)
+    if marks:
+        await recorder.add_events(row, marks)
 
     def deleted() -> list[int]:
         with _reader(db, readers, session_id) as r:
@@ -224,7 +285,7 @@ def delete_session(
     row = _row(db, session_id)
     readers.forget(row.path)
     try:
-        return SessionPublic.from_row(recorder.delete_session(session_id))
+        return _public(recorder.delete_session(session_id), recorder)
     except SessionBusy as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except SessionMissing as exc:
@@ -235,6 +296,6 @@ def delete_session(
 def restore_session(session_id: str, recorder: RecorderDep) -> SessionPublic:
     """Bring a deleted session back from trash."""
     try:
-        return SessionPublic.from_row(recorder.restore_session(session_id))
+        return _public(recorder.restore_session(session_id), recorder)
     except SessionMissing as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc

@@ -23,6 +23,7 @@ CAR_MODULES = [
     "drivelab.sim",
     "drivelab.sim.backend",
     "drivelab.sim.world",
+    "drivelab.sim.record",  # `drivelab sim record`: the car's pilots and frame encoder, nothing heavier
     "car_agent.link",
     "car_agent.spool",
     "car_agent.agent",

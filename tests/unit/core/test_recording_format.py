@@ -194,9 +194,9 @@ def test_deletion_marks_are_atomic_and_restorable(tmp_path: Path) -> None:
 def test_meta_rewrite(tmp_path: Path) -> None:
     path = tmp_path / "s"
     SessionWriter.create(path, _meta()).close()
-    new = SessionMeta(**{**_meta().__dict__, "notes": {"stopped_at": 5.0}})
+    new = SessionMeta(**{**_meta().__dict__, "provenance": {"stopped_at": 5.0}})
     rec.write_meta(path, new)
-    assert rec.read_meta(path).notes == {"stopped_at": 5.0}
+    assert rec.read_meta(path).provenance == {"stopped_at": 5.0}
 
 
 def test_data_files_roll_and_read_in_order(tmp_path: Path) -> None:

@@ -453,7 +453,7 @@ def test_repair_writes_a_clean_session_with_every_salvageable_frame_and_event(
             rec.StoredFrame.model_validate(h).model_dump() for h, _ in want_frames
         ]
         assert r.events() == want_events and r.deleted == want_deleted
-        notes = r.meta.notes["repaired"]
+        notes = r.meta.provenance["repaired"]
         assert notes["from"] == str(path.resolve()) and notes["frames"] == 37 and notes["lost_bytes"] > 0
         assert (r.meta.session_id, r.meta.car_id) == ("heal", "car-1")
     assert len(before_frames) == 40 and len(before_events) == 11  # 10 laps and the mark
@@ -484,7 +484,7 @@ def test_repair_of_a_session_without_a_readable_session_json(tmp_path: Path) -> 
     assert report.frames == 5 and report.events == 2
     with SessionReader(tmp_path / "out") as r:
         assert (r.meta.session_id, r.meta.car_id, r.meta.source) == ("s", "unknown", "unknown")
-        assert r.meta.created_at == 1.7e9 and r.meta.notes["repaired"]["meta_lost"] is True
+        assert r.meta.created_at == 1.7e9 and r.meta.provenance["repaired"]["meta_lost"] is True
 
 
 def test_repair_of_a_format_1_session_carries_its_deleted_json_over_as_a_mark(tmp_path: Path) -> None:

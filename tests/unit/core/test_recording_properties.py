@@ -54,7 +54,7 @@ def base_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     crash is test_recording_format's kill -9 test), so that hundreds of sessions take a few seconds."""
     with pytest.MonkeyPatch.context() as m:
         m.setattr(rec, "_fdatasync", lambda fd: None)
-        m.setattr(rec, "_fsync_dir", lambda path: None)
+        m.setattr(rec, "fsync_dir", lambda path: None)
         yield tmp_path_factory.mktemp("recording-properties")
 
 
@@ -363,13 +363,16 @@ def test_a_torn_tail_loses_exactly_the_cut_records_and_reopening_appends_after_t
         cut = int(cut_at * len(data))
         if snap is not None and ends:
             cut = min(max(min(ends, key=lambda e: abs(e - cut)) + snap, 0), len(data))
-        whole = sum(1 for e in ends if e <= cut)
+        extra = {"none": b"", "zeros": bytes(len(garbage)), "garbage": garbage}[tail]
+        torn = data[:cut] + extra
+        # A record is whole when its bytes are all still there: usually those before the cut, but the tail
+        # may happen to put back the very bytes it cut (a zero after a record that ended in a zero byte).
+        whole = sum(1 for e in ends if torn[:e] == data[:e])
         event(
             f"{which} cut: {'all kept' if whole == len(ends) else 'none kept' if not whole else 'some kept'}"
         )
         kept_bytes = ends[whole - 1] if whole else 0
-        extra = {"none": b"", "zeros": bytes(len(garbage)), "garbage": garbage}[tail]
-        target.write_bytes(data[:cut] + extra)
+        target.write_bytes(torn)
 
         frames, evs = planned_frames(ops), expected_events(ops)
         if which == FIRST_DATA_FILE:

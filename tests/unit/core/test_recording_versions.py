@@ -91,4 +91,21 @@ def test_a_field_added_to_the_frame_header_is_stored_served_and_read_with_no_oth
         w.append(h, b"\xff\xd8x", segment="b", wall_time=1.0)
     with rec.SessionReader(tmp_path / "s3") as r:
         assert r[0].battery_v == 7.9 and r.telemetry()["battery_v"].tolist() == [7.9]
-        assert r.meta.to_json()["format_version"] == 3 == rec.FORMAT_VERSION
+        assert r.meta.to_json()["format_version"] == rec.FORMAT_VERSION >= 3
+
+
+def test_session_json_before_format_4_reads_its_notes_object_as_provenance(tmp_path: Path) -> None:
+    # format 4 added the operator's metadata; the older "notes" object held machine facts (tub, repair)
+    with rec.SessionReader(RECORDING_V2) as r:
+        m = r.meta
+        assert (m.name, m.notes, m.tags, m.speed_label, m.provenance) == (None, "", (), None, {})
+        assert (m.teacher_speed_m_s, m.pipelined, m.track) == (None, None, None)
+    path = _copy_v1(tmp_path)
+    raw = (path / rec.META_FILE).read_text().replace('"notes": {}', '"notes": {"tub": {"path": "/t"}}')
+    (path / rec.META_FILE).write_text(raw.replace('"format_version": 1', '"format_version": 3'))
+    assert rec.read_meta(path).provenance == {"tub": {"path": "/t"}} and rec.read_meta(path).notes == ""
+    with rec.SessionWriter.open(path):  # resuming upgrades session.json to format 4, keeping what it said
+        pass
+    data = rec.read_meta(path).to_json()
+    assert data["format_version"] == rec.FORMAT_VERSION == 4
+    assert data["provenance"] == {"tub": {"path": "/t"}} and data["notes"] == "" and data["tags"] == []

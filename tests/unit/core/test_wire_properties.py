@@ -74,6 +74,7 @@ scalars = (
     | st.text(max_size=30)
 )
 frame_indexes = st.integers(0, 2**40 - 1)
+metres = st.floats(-10_000.0, 10_000.0)
 
 car_states = model(
     wire.CarState,
@@ -89,6 +90,9 @@ car_states = model(
     stop_reason=opt(texts),
     teacher_speed_m_s=opt(st.floats(0.0, 6.0)),
     pipelined=st.booleans(),
+    max_throttle=st.floats(0.0, 1.0),
+    teacher_throttle=opt(st.sampled_from(["speed_plan", "constant"])),
+    throttle_source=opt(st.sampled_from(["user", "speed_plan", "constant", "model"])),
 )
 
 frame_headers = model(
@@ -135,6 +139,14 @@ hellos = model(
     clock_rtt_s=opt(rtts),
     agent_version=st.text(max_size=64),
     track=opt(st.text(max_size=200)),
+    track_outline=opt(
+        model(
+            wire.TrackOutline,
+            name=st.text(min_size=1, max_size=200),
+            width_m=st.floats(0.01, 10.0),
+            centreline=st.lists(st.tuples(metres, metres), min_size=3, max_size=40).map(tuple),
+        )
+    ),
     state=car_states,
 )
 
@@ -159,7 +171,9 @@ COMMAND_BODIES: dict[str, st.SearchStrategy[Any]] = {
         compute=opt(st.sampled_from(["measured", "nominal"])),
         nominal_compute_ms=opt(delays),
         teacher_speed_m_s=opt(st.floats(0.05, 6.0)),
+        teacher_throttle=opt(st.sampled_from(["speed_plan", "constant"])),
     ),
+    "set_max_throttle": model(wire.SetMaxThrottle, max_throttle=st.floats(0.0, 1.0)),
     "estop": model(wire.EStop),
     "arm": model(wire.Arm),
     "reset": model(wire.Reset),

@@ -26,6 +26,7 @@ def test_train_argv_is_what_the_trainer_cli_parses(tmp_path: Path) -> None:
     params = TrainJobCreate(
         session_ids=["s1", "s2"], architecture="conv3d", label_shift_ms=-50, frames=3, crop_top=60,
         split="interleaved", n_folds=4, fold=3, epochs=7, patience=2, seed=9, label_field="label",
+        speed="slow",
     )  # fmt: skip
     argv = train_argv(params, ["/d/s1", "/d/s2"], tmp_path / "runs", "job-1", tmp_path / "p.jsonl", threads=2)
     assert argv[:4] == [sys.executable, "-m", "drivelab", "train"]
@@ -47,11 +48,12 @@ def test_train_argv_is_what_the_trainer_cli_parses(tmp_path: Path) -> None:
         str(tmp_path / "p.jsonl"),
         2,
     )
-    assert a.no_progress and a.json
+    assert a.no_progress and a.json and a.speed == "slow" and a.tag == [] and a.speed_label is None
     defaults = parser.parse_args(
         train_argv(TrainJobCreate(session_ids=["s"]), ["/s"], tmp_path, "j", tmp_path)[3:]
     )
     assert defaults.frames is None and defaults.split is None and defaults.threads is None
+    assert defaults.speed is None
 
 
 @pytest.mark.parametrize(
@@ -69,11 +71,21 @@ def test_train_argv_is_what_the_trainer_cli_parses(tmp_path: Path) -> None:
         {"session_ids": ["../etc"]},
         {"kind": "evaluate"},
         {"data": ["/tmp"]},
+        {"tags": ["Slow"]},
+        {"tags": "slow"},
+        {"speed_label": "very fast"},
+        {"speed": True},
+        {"session_ids": [], "tags": []},
     ],
 )
 def test_train_job_body_is_validated(bad: dict[str, object]) -> None:
     with pytest.raises(ValidationError):
         TrainJobCreate.model_validate({"session_ids": ["a"], **bad})
+
+
+def test_a_train_job_may_name_its_sessions_by_tags_or_speed_label_alone() -> None:
+    assert TrainJobCreate.model_validate({"tags": ["slow"]}).session_ids == []
+    assert TrainJobCreate.model_validate({"speed_label": "fast"}).tags == []
 
 
 def test_progress_is_read_from_the_trainer_jsonl(tmp_path: Path) -> None:

@@ -85,7 +85,7 @@ def test_known_floor_markings_appear_where_projected(tartu17: Track) -> None:
     img = SimBackend(sim).read().image.astype(np.float32)
     pose = (sim.car.x, sim.car.y, sim.car.yaw)
     sx, sy, sh = tartu17.pose_at(0.0)
-    # Points on the start line across the track, and on both edge tapes 0.5-1.5 m ahead.
+    # Points on the start tape across the track, and on both edge tapes 0.5-1.5 m ahead.
     line = [(sx - math.sin(sh) * o, sy + math.cos(sh) * o, 0.0) for o in np.linspace(-0.25, 0.25, 6)]
     tapes = []
     for ahead in np.linspace(0.5, 1.5, 5):
@@ -103,8 +103,11 @@ def test_known_floor_markings_appear_where_projected(tartu17: Track) -> None:
         assert ((uv >= 0) & (uv < [cam.width, cam.height])).all()
         return img[uv[:, 1], uv[:, 0]]
 
-    white_line, white_tape, bare = colours(line), colours(tapes), colours(floor_probe)
-    assert white_line.mean() > bare.mean() + 40
+    start_tape, white_tape, bare = colours(line), colours(tapes), colours(floor_probe)
+    # The start line is the track's coloured tape (blue by default; lamp pools brighten it a little) ...
+    assert np.abs(start_tape - np.array(tartu17.tape.colour)).max() < 45
+    assert (start_tape[:, 2] - start_tape[:, 0]).min() > 100 and np.abs(start_tape - bare.mean(0)).max() > 80
+    # ... the edge tape stays white.
     assert white_tape.mean() > bare.mean() + 40
     assert np.ptp(white_tape, axis=1).max() < 30  # white, not coloured
 

@@ -87,9 +87,8 @@ def test_fixture_imports_as_a_session(tmp_path: Path) -> None:
     tub = read_tub(FIXTURE_TUB)
     with SessionReader(tmp_path / "s") as reader:
         assert len(reader) == 40 and reader.deleted == {5, 6, 30}
-        assert (
-            reader.meta.source == "tub-import" and reader.meta.notes["tub"]["metadata"]["track"] == "tartu17"
-        )
+        assert reader.meta.source == "tub-import"
+        assert reader.meta.provenance["tub"]["metadata"]["track"] == "tartu17"
         records = list(reader)
     assert [r.segment for r in records] == [r.session_id for r in tub.records]
     assert [r.steering for r in records] == [r.values["user/angle"] for r in tub.records]

@@ -1,0 +1,158 @@
+"""The live lap tracker: follows every car through the hub's listeners and keeps each car's lap stream.
+
+A car's live stream is the lap-relevant events (`laps.LAP_EVENT_KINDS`) the hub has seen for it since its
+recording state last changed: while it records, exactly the events of its session (so the live table and
+`GET /api/sessions/{id}/laps` agree); while it does not, the events since it stopped recording or since this
+server started (stored nowhere, shown all the same). The table is derived from that stream with
+`laps.derive_laps`, like a session's; nothing else is kept. After a server restart mid-session the live
+table starts again from the restart, the session's table (read from disk) still has every lap.
+
+For other server parts (the lap-time tuner): `tracker.subscribe(fn)` calls `fn(car_id, lap_record)` on the
+event loop once for every lap completed by a new crossing of the car's table source (the record as derived at
+that moment: a later reject or split is not sent again; `tracker.table(car_id)` has the current table). It
+must not block; one that raises is logged and skipped. `subscribe` returns the function that unsubscribes.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from drivelab.core import wire
+from drivelab.core.events import Event, EventKind, EventSource
+from server.hub import CarHub
+from server.laps import LAP_EVENT_KINDS, FrameFacts, LapRecord, LapSettings, LapTable, derive_laps
+
+log = logging.getLogger(__name__)
+
+MAX_STREAM_EVENTS = 20_000  # a live stream keeps the newest this many (a session's table keeps all)
+FRAME_RING = 2_400  # recent frames kept per car for the lap records' battery (2 min at 20 Hz)
+
+LapListener = Callable[[str, LapRecord], None]  # (car_id, the lap just completed)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where and when an operator's event happened: the car's latest frame."""
+
+    segment: str  # the car's boot
+    seq: int
+    time: float  # its capture time (car clock)
+    position: tuple[float, float] | None
+
+
+@dataclass
+class _Stream:
+    session_id: str | None
+    initial: LapSettings
+    events: list[Event] = field(default_factory=list)
+
+
+@dataclass
+class _Frames:
+    seqs: list[int] = field(default_factory=list)
+    facts: list[FrameFacts] = field(default_factory=list)
+
+    def add(self, h: wire.FrameHeader) -> None:
+        if self.seqs and h.seq <= self.seqs[-1]:  # a new boot counts from 1 again
+            self.seqs.clear()
+            self.facts.clear()
+        self.seqs.append(h.seq)
+        pose = (h.pose[0], h.pose[1]) if h.pose is not None else None
+        self.facts.append(FrameFacts(h.seq, h.capture_time, h.battery_v, pose))
+        if len(self.seqs) > 2 * FRAME_RING:
+            del self.seqs[:-FRAME_RING], self.facts[:-FRAME_RING]
+
+    def at_seq(self, _segment: str | None, seq: int) -> FrameFacts | None:
+        k = bisect.bisect_right(self.seqs, seq) - 1
+        return self.facts[k] if k >= 0 else None
+
+
+class LapTracker:
+    """Each car's live lap stream and table; lap-completed notifications for other server parts."""
+
+    def __init__(self, hub: CarHub) -> None:
+        self.hub = hub
+        self._streams: dict[str, _Stream] = {}
+        self._frames: dict[str, _Frames] = {}
+        self._listeners: list[LapListener] = []
+        hub.add_event_listener(self._on_event)
+        hub.add_frame_listener(self._on_frame)
+
+    def subscribe(self, listener: LapListener) -> Callable[[], None]:
+        """Call listener(car_id, lap) for each lap a car completes; returns the unsubscribe function."""
+        self._listeners.append(listener)
+        return lambda: self._listeners.remove(listener) if listener in self._listeners else None
+
+    def table(self, car_id: str, source: EventSource | None = None) -> LapTable:
+        """The car's live lap table (empty for a car the tracker has seen nothing of)."""
+        stream = self._stream(car_id)
+        frames = self._frames.get(car_id)
+        return derive_laps(
+            stream.events,
+            initial=stream.initial,
+            frames=frames.at_seq if frames is not None else None,
+            source=source,
+        )
+
+    def placement(self, car_id: str) -> Placement | None:
+        """The car's latest frame as the place of an operator's event (None before its first frame)."""
+        link = self.hub.cars.get(car_id)
+        live = link.latest if link is not None else None
+        if live is None:
+            return None
+        h = live.header
+        pose = (h.pose[0], h.pose[1]) if h.pose is not None else None
+        return Placement(segment=live.boot_id, seq=h.seq, time=h.capture_time, position=pose)
+
+    # ---- hub listeners (on the event loop: cheap, never blocking) ---------------------------------------
+
+    def _stream(self, car_id: str) -> _Stream:
+        """The car's stream, started afresh when its recording session changed (started or stopped)."""
+        active = self.hub.recorder.active.get(car_id)
+        session_id = active.session_id if active is not None else None
+        stream = self._streams.get(car_id)
+        if stream is None or stream.session_id != session_id:
+            stream = _Stream(session_id, self._settings_now(car_id))
+            self._streams[car_id] = stream
+        return stream
+
+    def _settings_now(self, car_id: str) -> LapSettings:
+        link = self.hub.cars.get(car_id)
+        st = link.state if link is not None else None
+        if st is None:
+            return LapSettings()
+        return LapSettings(
+            mode=st.mode,
+            model_id=st.model_id,
+            throttle=st.throttle,
+            teacher_speed_m_s=st.teacher_speed_m_s,
+            artificial_delay_ms=st.artificial_delay_ms,
+        )
+
+    def _on_frame(self, car_id: str, header: wire.FrameHeader) -> None:
+        frames = self._frames.get(car_id)
+        if frames is None:
+            frames = self._frames[car_id] = _Frames()
+        frames.add(header)
+
+    def _on_event(self, car_id: str, event: Event) -> None:
+        if event.kind not in LAP_EVENT_KINDS:
+            return
+        stream = self._stream(car_id)
+        stream.events.append(event)
+        if len(stream.events) > MAX_STREAM_EVENTS:
+            del stream.events[: len(stream.events) - MAX_STREAM_EVENTS]
+        if event.kind != EventKind.LAP or not self._listeners:
+            return
+        table = self.table(car_id)
+        done = table.laps[-1] if table.laps else None
+        if done is None or done.event_index != len(stream.events) - 1:
+            return  # another source's crossing, or the start line
+        for fn in list(self._listeners):
+            try:
+                fn(car_id, done)
+            except Exception:
+                log.exception("lap listener %r failed on car %s", fn, car_id)
