@@ -59,6 +59,21 @@ class AdoptReport:
     problems: list[AdoptProblem] = field(default_factory=list)
 
 
+def recorded_span(reader: rec.SessionReader) -> float:
+    """Capture-clock seconds recorded, summed over the car boots (segments) of a session."""
+    cols = reader.telemetry()
+    total, start, prev, seg = 0.0, None, None, None
+    for t, s in zip(cols["capture_time"], cols["segment"], strict=True):
+        if start is None or s != seg or t < prev:
+            if start is not None and prev is not None:
+                total += prev - start
+            start, seg = float(t), s
+        prev = float(t)
+    if start is not None and prev is not None:
+        total += prev - start
+    return total
+
+
 def session_row(path: Path) -> SessionRow:
     """The `stopped` row a valid session folder gets; AdoptionError saying what is wrong otherwise."""
     if not _SESSION_ID.match(path.name):
@@ -76,6 +91,8 @@ def session_row(path: Path) -> SessionRow:
             n = len(reader)
             first = float(reader.header(0)["capture_time"]) if n else None
             last = float(reader.header(-1)["capture_time"]) if n else None
+            if last is not None and reader.header(0).get("segment") != reader.header(-1).get("segment"):
+                first = last - recorded_span(reader)  # as the recorder keeps it: the boots' spans summed
             damaged = reader.damaged_bytes + reader.torn_bytes
     except (rec.RecordingError, OSError, KeyError, TypeError, ValueError) as exc:
         raise AdoptionError(f"its frames cannot be read: {exc}") from None

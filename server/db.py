@@ -71,7 +71,8 @@ class SessionRow(Base):
 
     @property
     def duration_s(self) -> float:
-        """Capture-clock span of the recorded frames (0 with fewer than two)."""
+        """Capture-clock time recorded, summed over the car's boots (0 with fewer than two frames): the
+        recorder shifts first_capture_time at each new boot, whose clock starts afresh."""
         if self.first_capture_time is None or self.last_capture_time is None:
             return 0.0
         return self.last_capture_time - self.first_capture_time

@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import bisect
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from drivelab.core import wire
-from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.events import Event, EventKind, EventSource, StoredEvent
 from server.hub import CarHub
 from server.laps import LAP_EVENT_KINDS, FrameFacts, LapRecord, LapSettings, LapTable, derive_laps
 
@@ -141,6 +142,11 @@ class LapTracker:
     def _on_event(self, car_id: str, event: Event) -> None:
         if event.kind not in LAP_EVENT_KINDS:
             return
+        link = self.hub.cars.get(car_id)
+        if event.eseq is not None and not isinstance(event, StoredEvent) and link is not None:
+            # a car's event names no boot on the wire: the live table needs it to keep boots apart, as the
+            # session's stored events do
+            event = StoredEvent(**event.model_dump(), wall_time=time.time(), segment=link.boot_id)
         stream = self._stream(car_id)
         stream.events.append(event)
         if len(stream.events) > MAX_STREAM_EVENTS:

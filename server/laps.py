@@ -233,12 +233,22 @@ def derive_laps(
     pending: list[tuple[int, float | None]] = []
     reset = False
     last: tuple[float | None, int | None] | None = None  # (time, seq) of the previous crossing
+    last_segment: str | None = None  # the car boot of the previous crossing (None: not known)
+    reset_segment: str | None = None  # the boot of the last reset
     for i, e in enumerate(events):
         settings = settings.after(e)
         if e.kind == EventKind.LAP:
             crossings[e.source] = crossings.get(e.source, 0) + 1
             if e.source != src:
                 continue
+            seg = _segment(e)
+            if last is not None and None not in (seg, last_segment) and seg != last_segment:
+                # The car rebooted (a new segment: its clock and seqs start again): no lap pairs crossings of
+                # two boots. What the old boot had of its unfinished lap is dropped with it.
+                last = None
+                pending = [(j, t) for j, t in pending if _segment(events[j]) in (seg, None)]
+                reset = reset_segment in (seg, None) and reset
+            last_segment = seg if seg is not None else last_segment
             lap_time = e.lap_time_s
             if lap_time is None and last is not None and last[0] is not None and e.time is not None:
                 lap_time = e.time - last[0]
@@ -268,7 +278,7 @@ def derive_laps(
         elif e.kind == EventKind.INFRACTION:
             pending.append((i, e.time))
         elif e.kind == EventKind.RESET:
-            reset = True
+            reset, reset_segment = True, _segment(e)
         elif e.kind in (EventKind.LAP_REJECT, EventKind.LAP_SPLIT):
             if e.data.get("source") != src or e.lap is None or not 1 <= e.lap <= len(laps):
                 continue  # another source's table, or a lap that is not there

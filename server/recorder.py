@@ -95,8 +95,11 @@ class ActiveRecording:
     session_id: str
     car_id: str
     writer: rec.SessionWriter
+    # last - first is the capture-clock time recorded, summed over car boots (first is shifted at each new
+    # boot: two boots' clocks have nothing in common)
     first_capture: float | None = None
     last_capture: float | None = None
+    segment: str | None = None  # the boot of the last frame
     failed: bool = False
     unsynced_bytes: int = 0  # appended since the last successful commit: the car's backpressure measure
 
@@ -271,6 +274,13 @@ class Recorder:
         active.unsynced_bytes += len(jpeg)
         if active.first_capture is None:
             active.first_capture = h.capture_time
+        elif active.last_capture is not None and (
+            h.capture_time < active.last_capture or (active.segment is not None and boot_id != active.segment)
+        ):
+            # A new boot restarts the car's clock: keep the span recorded so far, so that duration (last -
+            # first capture time) adds up the boots' spans instead of mixing two clocks.
+            active.first_capture = h.capture_time - (active.last_capture - active.first_capture)
+        active.segment = boot_id
         active.last_capture = h.capture_time
         self._dirty.add(active.car_id)
 

@@ -83,3 +83,32 @@ def test_openapi_documents_the_rest_api(live_server: LiveServer) -> None:
     ok = paths["/api/cars"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
     assert ok["items"]["$ref"].endswith("/CarPublic")
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+
+
+def test_duration_adds_up_the_boots_of_a_car_restarted_mid_session(live_server: LiveServer) -> None:
+    """A restarted car's clock starts afresh: the session's duration is the two boots' spans summed (the
+    capture times of two boots used to be subtracted: -409 s in a review)."""
+    h = live_server.headers
+
+    async def run() -> str:
+        async with httpx.AsyncClient(base_url=live_server.base_url, headers=h) as client:
+            async with WireCar(live_server.car_url("car-boots"), "car-boots", boot_id="b1") as car:
+                await car.wait_registered()
+                sid = str(
+                    (await client.post("/api/sessions", json={"car_id": "car-boots"})).json()["session_id"]
+                )
+                for seq in range(1, 21):  # 1000.05 .. 1001.0: 0.95 s
+                    await car.send_frame(seq, JPEG, capture_time=1000.0 + seq * 0.05)
+                await car.wait_acked(20)
+            async with WireCar(live_server.car_url("car-boots"), "car-boots", boot_id="b2") as car:
+                await car.wait_registered()
+                for seq in range(1, 11):  # 5.05 .. 5.5: 0.45 s, on a clock that started again
+                    await car.send_frame(seq, JPEG, capture_time=5.0 + seq * 0.05)
+                await car.wait_acked(10)
+                assert (await client.post(f"/api/sessions/{sid}/stop")).status_code == 200
+        return sid
+
+    sid = asyncio.run(run())
+    session = httpx.get(f"{live_server.base_url}/api/sessions/{sid}", headers=h).json()
+    assert session["frame_count"] == 30
+    assert abs(session["duration_s"] - (0.95 + 0.45)) < 1e-6

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from drivelab.core.events import Event, EventKind, EventSource
+from drivelab.core.events import Event, EventKind, EventSource, StoredEvent
 from server.laps import FrameFacts, LapSettings, derive_laps, lap_stats
 
 
@@ -146,3 +146,39 @@ def test_stats_of_one_lap_have_no_sd_and_kinds_are_new() -> None:
     assert table.stats.sd_s is None and table.stats.mean_s == 12.0 and table.stats.best_lap == 1
     assert lap_stats([]).best_s is None
     assert EventKind("lap_reject") is EventKind.LAP_REJECT and EventKind("lap_split") is EventKind.LAP_SPLIT
+
+
+def stored(kind: str, source: str, segment: str, **fields: Any) -> Event:
+    return StoredEvent.model_validate(
+        {"kind": kind, "source": source, "wall_time": 0.0, "segment": segment, **fields}
+    )
+
+
+def test_no_lap_pairs_crossings_of_two_car_boots() -> None:
+    """A car restarted mid-session counts its clock and seqs from the start again: the reviewer's lap across
+    the reboot had -572 s, valid, clean and best."""
+    ops = [
+        ev("lap", "operator", time=1000.0, seq=500, data={"segment": "b1"}),
+        ev("lap", "operator", time=1012.0, seq=740, data={"segment": "b1"}),  # lap 1: 12 s
+        ev("infraction", "operator", time=1013.0, data={"segment": "b1"}),  # the old boot's unfinished lap
+        ev("lap", "operator", time=5.0, seq=90, data={"segment": "b2"}),  # the start line of boot 2
+        ev("infraction", "operator", time=8.0, data={"segment": "b2"}),
+        ev("lap", "operator", time=18.0, seq=350, data={"segment": "b2"}),  # lap 2: 13 s, one infraction
+    ]
+    table = derive_laps(ops)
+    assert [(lap.lap_time_s, lap.infractions, lap.start_seq) for lap in table.laps] == [
+        (12.0, 0, 500),
+        (13.0, 1, 90),
+    ]
+    # The simulator tells its own lap time: the first lap of the new boot is a lap (from its standing start),
+    # starting lap_time_s before it, not at the old boot's last crossing.
+    sims = [
+        stored("lap", "sim", "b1", time=500.0, lap_time_s=12.5, seq=200),
+        stored("lap", "sim", "b2", time=14.0, lap_time_s=14.0, seq=280),
+    ]
+    laps = derive_laps(sims).laps
+    assert [(lap.start_time, lap.end_time, lap.start_seq) for lap in laps] == [
+        (487.5, 500.0, None),
+        (0.0, 14.0, None),
+    ]
+    assert all(lap.lap_time_s is not None and lap.lap_time_s > 0 for lap in laps)

@@ -1,0 +1,39 @@
+"""Adopting a session folder: the row it gets (server.adoption.session_row)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drivelab.core import recording as rec
+from drivelab.core.wire import FrameHeader
+from server.adoption import session_row
+
+JPEG = b"\xff\xd8" + bytes(50) + b"\xff\xd9"
+
+
+def _write(path: Path, frames: list[tuple[str, float]]) -> None:
+    meta = rec.SessionMeta(session_id=path.name, car_id="car-1", created_at=1.7e9, source="sim")
+    with rec.SessionWriter.create(path, meta) as w:
+        seqs: dict[str, int] = {}
+        for segment, t in frames:
+            seqs[segment] = seqs.get(segment, 0) + 1
+            h = FrameHeader(seq=seqs[segment], capture_time=t, steering=0.0, throttle=0.0, mode="user")
+            w.append(h, JPEG, segment=segment, wall_time=1.7e9 + t)
+        w.sync()
+
+
+def test_an_adopted_session_of_two_boots_has_their_spans_summed(tmp_path: Path) -> None:
+    path = tmp_path / "s-two-boots"
+    _write(path, [("b1", 100.0 + 0.05 * i) for i in range(21)] + [("b2", 3.0 + 0.05 * i) for i in range(11)])
+    row = session_row(path)
+    assert row.frame_count == 32
+    assert row.duration_s == pytest.approx(1.0 + 0.5)
+
+
+def test_an_adopted_session_of_one_boot_spans_its_capture_times(tmp_path: Path) -> None:
+    path = tmp_path / "s-one-boot"
+    _write(path, [("b1", 7.0 + 0.05 * i) for i in range(41)])
+    row = session_row(path)
+    assert row.duration_s == pytest.approx(2.0)
