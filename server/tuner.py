@@ -28,6 +28,7 @@ import bisect
 import contextlib
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,6 +42,7 @@ log = logging.getLogger(__name__)
 Control = Literal["throttle", "teacher_speed"]
 # The lap source a car's laps are taken from: the first that car reports in this order wins.
 LAP_SOURCE_RANK: dict[str, int] = {EventSource.SIM: 0, EventSource.DETECTOR: 1, EventSource.OPERATOR: 2}
+RECENT_SPEED_FRAMES = 400  # ~20 s at 20 Hz: the car's top speed of late, to see a target it cannot reach
 SPEED_LIMITS_M_S = (0.05, 6.0)  # set_pilot_options.teacher_speed_m_s
 
 
@@ -89,6 +91,7 @@ class _Car:
     profile: tuple[list[float], list[float], float, float] | None = None  # times, dists, lap time, distance
     in_flight: bool = False
     window: tuple[float, float, float] | None = None  # speed target without laps: start, distance, last t
+    recent_speeds: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_SPEED_FRAMES))
 
     def odometer_at(self, t: float) -> float | None:
         """Metres driven at capture time `t`, interpolated between samples; None outside them."""
@@ -170,6 +173,7 @@ class LapTimeTuner:
         t, speed = header.capture_time, header.speed
         if speed is None:
             return
+        car.recent_speeds.append(abs(speed))
         last = car.last_time()
         if last is not None and t <= last:
             car.samples.clear()  # a new boot: its clock starts afresh
@@ -346,6 +350,17 @@ class LapTimeTuner:
                 return False
             step = max(-s.max_speed_step_m_s, min(s.max_speed_step_m_s, old_speed * factor - old_speed))
             new = max(SPEED_LIMITS_M_S[0], min(SPEED_LIMITS_M_S[1], old_speed + step))
+            reached = max(car.recent_speeds, default=None)
+            if new > old_speed and reached is not None and old_speed > reached + s.max_speed_step_m_s:
+                # The car does not reach the speed it is asked for (max throttle, a flat battery): a higher
+                # target would only wind up, to be let loose once the limit goes.
+                car.status, car.reason = (
+                    "holding",
+                    f"{head}: the car reaches {reached:.2f} m/s of the teacher's {old_speed:.2f} m/s "
+                    f"(max throttle {st.max_throttle:.2f}?), cannot go further",
+                )
+                self._publish(car_id, link)
+                return False
             command = wire.SetPilotOptions(teacher_speed_m_s=round(new, 4))
             change = f"teacher speed {old_speed:.3f} -> {new:.3f} m/s"
         car.in_flight = True

@@ -80,12 +80,13 @@ class Car:
         self.t, self.seq, self.lap, self.along = 100.0, 0, 0, 0.0
         self.lap_started = self.t
         self.lap_times: list[float] = []
+        self.top_speed = float("inf")  # what the car can reach at all (its max throttle, a flat battery)
 
     def speed(self) -> float:
         st = self.hub.state
         fade = 1.0 - 0.001 * self.lap
         if st.throttle_source == "speed_plan":
-            return (st.teacher_speed_m_s or 0.0) * 0.97 * fade
+            return min((st.teacher_speed_m_s or 0.0) * 0.97, self.top_speed) * fade
         return max(0.0, 4.0 * (min(st.throttle, st.max_throttle) - 0.08)) * fade
 
     async def drive(self, laps: int, *, stop_in_lap: int | None = None) -> None:
@@ -170,6 +171,23 @@ def test_the_teacher_speed_plan_is_adjusted_through_teacher_speed() -> None:
         mean = LAP_M / car.lap_times[-1]
         assert abs(mean / 1.5 - 1) < 0.03
         assert hub.state.teacher_speed_m_s is not None and hub.state.teacher_speed_m_s > 1.5  # it loses 3 %
+
+    asyncio.run(run())
+
+
+def test_the_teacher_speed_is_not_wound_up_past_what_the_car_reaches() -> None:
+    """A car held back (its max throttle) cannot follow a higher teacher speed: raising it without end only
+    stored up a lurch for the moment the limit went (a review saw 1.14 -> 2.84 m/s, then wall hits)."""
+
+    async def run() -> None:
+        hub, tuner, car = setup(driving(teacher_throttle="speed_plan", throttle_source="speed_plan"))
+        car.top_speed = 1.3
+        tuner.set_target("c", lap_time_s=LAP_M / 2.0)  # 2 m/s: out of its reach
+        await car.drive(30)
+        assert hub.state.teacher_speed_m_s is not None
+        assert hub.state.teacher_speed_m_s <= 1.3 + 2 * tuner.settings.max_speed_step_m_s
+        public = tuner.target("c")
+        assert public is not None and "cannot go further" in public.reason, public.reason
 
     asyncio.run(run())
 
