@@ -75,7 +75,8 @@ class ErasePublic(BaseModel):
     segment: str  # the car boot whose clock the times are on
     from_time: float  # car clock s: frames with from_time <= capture_time <= to_time
     to_time: float
-    frames: int  # frames in the window (now all marked deleted)
-    ranges: list[tuple[int, int]]  # their [start, stop) indexes: POST .../frames/restore {"ranges"} undoes it
+    frames: int  # frames of the window this erase marked deleted
+    already_deleted: int  # frames of the window deleted before (by other marks): left to those marks
+    ranges: list[tuple[int, int]]  # [start, stop) of the frames it marked: POST .../frames/restore undoes it
     live_frames: int
     deleted_frames: int

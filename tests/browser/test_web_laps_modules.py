@@ -34,6 +34,8 @@ def test_lap_markers_cells_and_stats(modules: Any) -> None:
             erase: m.describeErase({session_id: 's1', from_time: 10, to_time: 15, frames: 100,
                                     ranges: [[5, 105]]}),
             empty: m.describeErase({session_id: 's1', from_time: 10, to_time: 15, frames: 0, ranges: []}),
+            partly: m.describeErase({session_id: 's1', from_time: 10, to_time: 15, frames: 2,
+                                     already_deleted: 3, ranges: [[5, 7]]}),
           };
         }""",
         LAP,
@@ -60,7 +62,8 @@ def test_lap_markers_cells_and_stats(modules: Any) -> None:
         "best 3 clean in a row 14.51 s (laps 2–4) · 1 infraction"
     )
     assert out["erase"] == "erased the last 5.0 s: 100 frames (index 5–104) of s1"
-    assert out["empty"] == "erase: no frames in the last 5.0 s"
+    assert out["empty"] == "erase: no frames to mark in the last 5.0 s"
+    assert out["partly"] == "erased the last 5.0 s: 2 frames (index 5–6) of s1 (3 deleted before, left so)"
 
 
 def test_the_throttle_control_acts_only_where_it_decides_the_throttle(modules: Any) -> None:

@@ -77,6 +77,19 @@ def test_erase_last_seconds_marks_exactly_the_window_and_restores(live_server: L
             )
             assert restored["deleted"] == [] and await _counts(client, sid) == (120, 0)
 
+            # Frames another mark deleted inside the window are not the erase's: undoing it leaves them.
+            _ok(await client.post(f"/api/sessions/{sid}/frames/delete", json={"ranges": [[75, 78]]}))
+            erased = _ok(
+                await client.post(
+                    f"/api/cars/{car_id}/erase-last", json={"seconds": 1.5, "before": "last_infraction"}
+                )
+            )
+            assert (erased["frames"], erased["already_deleted"]) == (n - 3, 3)
+            assert not any(a < 78 and b > 75 for a, b in erased["ranges"])
+            _ok(await client.post(f"/api/sessions/{sid}/frames/restore", json={"ranges": erased["ranges"]}))
+            assert await _deleted(client, sid) == {75, 76, 77}
+            _ok(await client.post(f"/api/sessions/{sid}/frames/restore", json={"ranges": [[75, 78]]}))
+
             # Before now (the car's latest frame), the default 5 s.
             erased = _ok(await client.post(f"/api/cars/{car_id}/erase-last", json={}))
             now = window(TIMES[-1], 5.0)

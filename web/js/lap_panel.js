@@ -61,9 +61,10 @@ export function lapCells(lap) {
 /** What an erase marked, in words. */
 export function describeErase(result) {
   const span = `${(result.to_time - result.from_time).toFixed(1)} s`;
-  if (result.frames === 0) return `erase: no frames in the last ${span}`;
+  const before = result.already_deleted ? ` (${result.already_deleted} deleted before, left so)` : "";
+  if (result.frames === 0) return `erase: no frames to mark in the last ${span}${before}`;
   const ranges = result.ranges.map(([a, b]) => (b - a === 1 ? `${a}` : `${a}–${b - 1}`)).join(", ");
-  return `erased the last ${span}: ${result.frames} frames (index ${ranges}) of ${result.session_id}`;
+  return `erased the last ${span}: ${result.frames} frames (index ${ranges}) of ${result.session_id}${before}`;
 }
 
 export class LapPanel {

@@ -272,7 +272,7 @@ async def _erase(
             await asyncio.to_thread(active.writer.sync)
     frame_times = _frame_times(request)
 
-    def plan() -> tuple[list[Event], list[int], str, float]:
+    def plan() -> tuple[list[Event], list[int], int, str, float]:
         with readers.use(row.path) as r, frame_times.use(r) as frames:
             end, seg, what = before_time, segment, "the last frame"
             if before_event is not None or last_infraction:
@@ -296,12 +296,15 @@ async def _erase(
                 end, seg, what = ev.time, _event_segment(ev), f"{ev.kind} event {index}"
             elif before_time is not None:
                 what = f"capture time {before_time}"
-            indexes, seg, end = _window(frames, seconds, end, seg)
+            window, seg, end = _window(frames, seconds, end, seg)
+            # Only the frames this erase deletes: its ranges are what undoes it, and must not restore frames
+            # another mark had deleted.
+            indexes = [i for i in window if i not in r.deleted]
             detail = f"erase the {seconds:g} s before {what}"
             marks = rec.mark_events(EventKind.DELETE, indexes, len(r), detail=detail) if indexes else []
-            return marks, indexes, seg, end
+            return marks, indexes, len(window) - len(indexes), seg, end
 
-    marks, indexes, seg, end = await asyncio.to_thread(plan)
+    marks, indexes, already, seg, end = await asyncio.to_thread(plan)
     if marks:
         await recorder.add_events(row, marks)
 
@@ -316,6 +319,7 @@ async def _erase(
         from_time=end - seconds,
         to_time=end,
         frames=len(indexes),
+        already_deleted=already,
         ranges=[r for m in marks for r in (m.ranges or ())],
         live_frames=total - deleted,
         deleted_frames=deleted,
