@@ -139,10 +139,24 @@ def unregistered(db: Database, sessions_dir: Path) -> tuple[list[Path], list[Ado
     """Session folders with no row (sorted by name), and the `.rec-` folders (reported: unfinished)."""
     if not sessions_dir.is_dir():
         return [], []
-    known = {row.id for row in db.list_sessions(include_deleted=True)}
+    known = {row.id: row for row in db.list_sessions(include_deleted=True)}
     folders, problems = [], []
     for p in sorted(sessions_dir.iterdir()):
-        if not p.is_dir() or p.name in known:
+        if p.is_symlink():  # marks and events would be written wherever it points
+            problems.append(AdoptProblem(p.name, "a symbolic link: move the session folder here instead"))
+            continue
+        if not p.is_dir():
+            continue
+        row = known.get(p.name)
+        if row is not None:
+            if Path(row.path).resolve() != p.resolve():  # another folder of that id is the registered one
+                problems.append(
+                    AdoptProblem(
+                        p.name,
+                        f"session id {p.name} is taken by a {row.status} session at {row.path}: rename this "
+                        "folder (and its session_id in session.json), or purge the trash first",
+                    )
+                )
             continue
         if p.name.startswith(STAGING_PREFIX):
             problems.append(

@@ -64,6 +64,12 @@ async def _drivelab_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": str(exc)}, status_code=status)
 
 
+async def _unexpected_error(request: Request, exc: Exception) -> JSONResponse:
+    """A bug or an unforeseen OS error: 500 in the one error shape (Starlette logs the traceback)."""
+    log.error("%s %s: unexpected %s: %s", request.method, request.url.path, type(exc).__name__, exc)
+    return JSONResponse({"detail": f"internal server error ({type(exc).__name__})"}, status_code=500)
+
+
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     """422 in the API's one error shape: `detail` says what is wrong in words, `errors` lists each fault."""
     errors = exc.errors() if isinstance(exc, RequestValidationError) else []
@@ -150,6 +156,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         lifespan=lifespan,
     )
     app.add_exception_handler(DrivelabError, _drivelab_error)
+    app.add_exception_handler(Exception, _unexpected_error)  # runs in ServerErrorMiddleware, which re-raises
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_middleware(RefuseBeforeReading)  # outermost: auth and body size before anything reads a body
     app.include_router(health.router)

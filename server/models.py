@@ -52,6 +52,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         (409, "the state does not allow it now (not connected, already recording, ...)"),
         (413, "request body over the route's limit"),
         (422, "a body or parameter that does not validate"),
+        (500, "an unexpected server error (logged with its traceback)"),
     )
 }
 

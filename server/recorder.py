@@ -540,6 +540,10 @@ class Recorder:
         dst = self.sessions_dir / session_id
         if not Path(row.path).exists():
             raise SessionMissing(f"session {session_id}: its files are gone from the trash ({row.path})")
+        if dst.exists() or dst.is_symlink():
+            raise SessionBusy(
+                f"session {session_id} cannot come back: {dst} exists (another folder took its id): move it"
+            )
         os.rename(row.path, dst)
         out = self.db.set_status(session_id, STOPPED, path=str(dst))
         assert out is not None

@@ -129,7 +129,7 @@ def _record(
 ) -> int:
     """Record with the checked settings (SIGINT/SIGTERM set `stop`: the frames so far are kept)."""
     from drivelab.sim.errors import SimError
-    from drivelab.sim.record import RecordProgress, record_session
+    from drivelab.sim.record import STAGING_PREFIX, RecordProgress, record_session
 
     target = f"{args.laps} laps" if args.laps else f"{args.seconds:g} s"
     shown_at, shown_laps = 0.0, 0
@@ -168,6 +168,14 @@ def _record(
         "jpeg_quality": args.jpeg_quality,
     }
     sessions_dir = Path(args.data_dir) / "sessions"
+    if args.session_id:  # a taken id is a bad flag (2), found before anything is driven
+        sid = args.session_id
+        trash = Path(args.data_dir) / "trash"  # the server's trash: a deleted session keeps its id
+        for taken in (sessions_dir / sid, sessions_dir / f"{STAGING_PREFIX}{sid}", trash / sid):
+            if taken.exists():
+                return _fail(
+                    progress_file, ValueError(f"{taken} already exists: choose another session id"), 2
+                )
     _emit(progress_file, {"event": "start", "laps": args.laps, "seconds": args.seconds})
     try:
         result = record_session(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 
 import httpx
+import pytest
 
 from tests.integration.conftest import LiveServer
 from tests.wire_car import WireCar
@@ -112,3 +113,23 @@ def test_duration_adds_up_the_boots_of_a_car_restarted_mid_session(live_server: 
     session = httpx.get(f"{live_server.base_url}/api/sessions/{sid}", headers=h).json()
     assert session["frame_count"] == 30
     assert abs(session["duration_s"] - (0.95 + 0.45)) < 1e-6
+
+
+def test_restore_into_a_taken_id_is_409_and_a_bug_is_500_in_the_one_error_shape(
+    live_server: LiveServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    h, base = live_server.headers, live_server.base_url
+    sid = _record(live_server, "car-taken", 3)
+    assert httpx.delete(f"{base}/api/sessions/{sid}", params={"confirm": sid}, headers=h).status_code == 200
+    (live_server.data_dir / "sessions" / sid).mkdir()  # another folder took the id meanwhile
+    r = httpx.post(f"{base}/api/sessions/{sid}/restore", headers=h)
+    assert r.status_code == 409 and "exists" in r.json()["detail"], r.text
+    (live_server.data_dir / "sessions" / sid).rmdir()
+    assert httpx.post(f"{base}/api/sessions/{sid}/restore", headers=h).status_code == 200
+
+    def broken(session_id: str) -> None:
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(live_server.app.state.recorder, "restore_session", broken)
+    r = httpx.post(f"{base}/api/sessions/{sid}/restore", headers=h)
+    assert r.status_code == 500 and r.json() == {"detail": "internal server error (OSError)"}, r.text

@@ -37,3 +37,26 @@ def test_an_adopted_session_of_one_boot_spans_its_capture_times(tmp_path: Path) 
     _write(path, [("b1", 7.0 + 0.05 * i) for i in range(41)])
     row = session_row(path)
     assert row.duration_s == pytest.approx(2.0)
+
+
+def test_symlinks_and_folders_of_a_taken_id_are_reported_not_adopted(tmp_path: Path) -> None:
+    from server.adoption import unregistered
+    from server.db import DELETED, Database
+
+    sessions, trash = tmp_path / "sessions", tmp_path / "trash"
+    sessions.mkdir()
+    outside = tmp_path / "elsewhere" / "s-link"
+    _write(outside, [("b1", 1.0), ("b1", 1.05)])
+    (sessions / "s-link").symlink_to(outside)
+    _write(sessions / "s-taken", [("b1", 1.0), ("b1", 1.05)])
+    _write(sessions / "s-new", [("b1", 1.0), ("b1", 1.05)])
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    row = session_row(sessions / "s-taken")
+    row.status, row.path = DELETED, str(trash / "s-taken")  # the registered s-taken is in the trash
+    db.add_session(row)
+    folders, problems = unregistered(db, sessions)
+    assert [p.name for p in folders] == ["s-new"]
+    why = {p.folder: p.detail for p in problems}
+    assert "symbolic link" in why["s-link"]
+    assert "taken by a deleted session" in why["s-taken"]
+    db.close()

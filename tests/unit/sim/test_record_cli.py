@@ -128,3 +128,16 @@ def test_the_server_and_the_recorder_agree_on_the_unfinished_folder_prefix() -> 
     from server.adoption import STAGING_PREFIX as skipped
 
     assert written == skipped == ".rec-"
+
+
+@pytest.mark.parametrize("where", ["sessions/taken", "sessions/.rec-taken", "trash/taken"])
+def test_a_taken_session_id_is_a_bad_flag(
+    where: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A deleted session keeps its id in the server's trash: a new recording under it would be hidden from
+    adoption and block the old one's restore."""
+    (tmp_path / where).mkdir(parents=True)
+    argv = ["sim", "record", "--data-dir", str(tmp_path), "--laps", "1", "--session-id", "taken"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "already exists" in err and where in err
