@@ -130,7 +130,14 @@ def test_laps_and_infractions_of_every_source_reject_and_split(live_server: Live
             assert rejected["stats"]["valid_laps"] == 4
             again = await client.post(f"/api/cars/{car_id}/laps/last/reject", json={})
             assert again.status_code == 409 and "already" in again.json()["detail"]
-            for bad in ({"at_s": "3"}, {"at_s": True}, {"at_s": 0}, {"at_s": 100.0}, {"when": 1}):
+            for bad in (
+                {"at_s": "3"},
+                {"at_s": True},
+                {"at_s": 0},
+                {"at_s": 0.0001},
+                {"at_s": 100.0},
+                {"when": 1},
+            ):
                 r = await client.post(f"/api/cars/{car_id}/laps/last/split", json=bad)
                 assert r.status_code == 422, (bad, r.text)
             r = await client.post(f"/api/cars/{car_id}/laps/last/split", json={"source": "teacher"})

@@ -96,6 +96,9 @@ async def session_laps(
     return await asyncio.to_thread(_session_table, row, readers, _frame_times(request), _source(source))
 
 
+MIN_SPLIT_LAP_S = 1.0  # each half of a split lap: a cut a hair after the start would make a 0.1 ms best lap
+
+
 def _known_car(hub: CarHub, car_id: str) -> None:
     if car_id not in hub.cars:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no car {car_id}")
@@ -213,10 +216,11 @@ async def split_last_lap(
     if last.start_time is None or last.lap_time_s is None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"lap {last.lap}: its start is not known")
     at = body.at_s if body.at_s is not None else last.lap_time_s / 2
-    if not 0 < at < last.lap_time_s:
+    if not MIN_SPLIT_LAP_S <= at <= last.lap_time_s - MIN_SPLIT_LAP_S:
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"at_s {at} is not inside lap {last.lap} (0 < at_s < {last.lap_time_s:.3f})",
+            f"at_s {at} does not leave two laps of at least {MIN_SPLIT_LAP_S:g} s in lap {last.lap} "
+            f"({MIN_SPLIT_LAP_S:g} <= at_s <= {last.lap_time_s - MIN_SPLIT_LAP_S:.3f})",
         )
     event = Event(
         kind=EventKind.LAP_SPLIT,
