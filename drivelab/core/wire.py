@@ -231,27 +231,43 @@ CarMessage = CarTextMessage | Frame
 # ---- server -> car ---------------------------------------------------------------------------------------
 
 
-class SetMode(_Msg):
+def _kind_required(schema: dict[str, Any]) -> None:
+    """A command's `kind` has its one value as default (so code can build one without it), yet every command
+    on the wire and in a REST body must name it: the schema says so."""
+    required = schema.setdefault("required", [])
+    if "kind" not in required:
+        required.insert(0, "kind")
+
+
+class _Command(_Msg):
+    """Base of the server -> car commands (discriminated by `kind`)."""
+
+    model_config = ConfigDict(
+        frozen=True, extra="forbid", allow_inf_nan=False, strict=False, json_schema_extra=_kind_required
+    )
+
+
+class SetMode(_Command):
     kind: Literal["set_mode"] = "set_mode"
     mode: Mode
 
 
-class SetThrottle(_Msg):
+class SetThrottle(_Command):
     kind: Literal["set_throttle"] = "set_throttle"
     throttle: Unit
 
 
-class SetTrim(_Msg):
+class SetTrim(_Command):
     kind: Literal["set_trim"] = "set_trim"
     steering_trim: Annotated[float, Field(ge=-0.5, le=0.5)]
 
 
-class SetDelay(_Msg):
+class SetDelay(_Command):
     kind: Literal["set_delay"] = "set_delay"
     artificial_delay_ms: Annotated[float, Field(ge=0.0, le=5000.0)]
 
 
-class SetPilotOptions(_Msg):
+class SetPilotOptions(_Command):
     """Options of the drive loop and pilot, applied all or nothing; a field left None keeps its value."""
 
     kind: Literal["set_pilot_options"] = "set_pilot_options"
@@ -267,32 +283,32 @@ class SetPilotOptions(_Msg):
     teacher_throttle: TeacherThrottle | None = None
 
 
-class SetMaxThrottle(_Msg):
+class SetMaxThrottle(_Command):
     """The car's own cap on |throttle|, applied at actuation to every mode's command (the car's safety)."""
 
     kind: Literal["set_max_throttle"] = "set_max_throttle"
     max_throttle: Annotated[float, Field(ge=0.0, le=1.0)]
 
 
-class EStop(_Msg):
+class EStop(_Command):
     kind: Literal["estop"] = "estop"
 
 
-class Arm(_Msg):
+class Arm(_Command):
     kind: Literal["arm"] = "arm"
 
 
-class Reset(_Msg):
+class Reset(_Command):
     kind: Literal["reset"] = "reset"
 
 
-class Record(_Msg):
+class Record(_Command):
     kind: Literal["record"] = "record"
     on: bool
     session_id: Ident | None = None
 
 
-class LoadModel(_Msg):
+class LoadModel(_Command):
     """Download the artifact (model.onnx + card.json, a zip) with the car token, check it, and swap it in."""
 
     kind: Literal["load_model"] = "load_model"

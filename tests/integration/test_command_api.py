@@ -30,9 +30,10 @@ def test_openapi_has_one_schema_per_command_kind_and_every_answer(live_server: L
     for kind, name in kinds.items():
         schema = spec["components"]["schemas"][name]
         assert schema["properties"]["kind"]["const"] == kind and schema["additionalProperties"] is False
+        assert schema["required"][0] == "kind"  # {"throttle": 0.3} alone is not a command
     throttle = spec["components"]["schemas"]["SetThrottle"]["properties"]["throttle"]
     assert (throttle["type"], throttle["minimum"], throttle["maximum"]) == ("number", -1.0, 1.0)
-    assert {"200", "202", "401", "409", "413", "422", "504"} <= set(post["responses"])
+    assert {"200", "202", "401", "409", "413", "422", "500", "504"} <= set(post["responses"])
     error = spec["components"]["schemas"]["ErrorPublic"]["properties"]
     assert {"detail", "errors", "command_id"} <= set(error)
     estop = spec["paths"]["/api/cars/{car_id}/estop"]["post"]["responses"]
