@@ -368,7 +368,7 @@ ACTIVE_JOB_STATUSES: tuple[str, ...] = ("queued", "running")
 class TrainJobCreate(BaseModel):
     """A training run of `drivelab train` on recorded sessions of this server (nothing else)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "5" or true are not numbers
 
     kind: Literal["train"] = "train"
     # Which sessions: these ids, and every stopped session with frames that carries all `tags` and, when
@@ -441,7 +441,7 @@ class RecordJobCreate(BaseModel):
     """A headless recording (`drivelab sim record`): the simulated car drives laps or sim seconds in virtual
     time into a new session of this server, registered when the job succeeds."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "5" or true are not numbers
 
     kind: Literal["record"]
     laps: Annotated[StrictInt, Field(ge=1, le=10_000)] | None = None
@@ -449,7 +449,8 @@ class RecordJobCreate(BaseModel):
     mode: RecordMode = "teacher"
     # the model of a succeeded training job of this server (pilot modes only)
     model_job_id: Ident | None = None
-    throttle: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.3  # pilot_steering's constant throttle
+    # pilot_steering's constant throttle (default 0.3); refused in the other modes, which ignore it
+    throttle: Annotated[float, Field(ge=-1.0, le=1.0)] | None = None
     speed: SpeedRegime | Annotated[StrictFloat | StrictInt, Field(ge=0.05, le=6.0)] = "fast"  # teacher
     track: TrackName = "tartu17"
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
@@ -474,6 +475,8 @@ class RecordJobCreate(BaseModel):
             raise ValueError("mode 'teacher' drives without a model: leave model_job_id out")
         if self.mode != "teacher" and self.model_job_id is None:
             raise ValueError(f"mode {self.mode!r} needs model_job_id (a succeeded training job)")
+        if self.throttle is not None and self.mode != "pilot_steering":
+            raise ValueError(f"throttle is pilot_steering's constant throttle: mode {self.mode!r} ignores it")
         return self
 
 

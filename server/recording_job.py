@@ -36,8 +36,8 @@ def record_argv(
     argv += ["--mode", params.mode]
     if model_dir is not None:
         argv += ["--model", model_dir]
-    if params.mode == "pilot_steering":
-        argv += ["--throttle", repr(params.throttle)]
+    if params.mode == "pilot_steering" and params.throttle is not None:
+        argv += ["--throttle", repr(params.throttle)]  # else the command's own default
     argv += ["--speed", str(params.speed), "--track", params.track, "--seed", str(params.seed)]
     argv += ["--delay-ms", repr(params.delay_ms), "--compute-ms", repr(params.compute_ms)]
     argv += ["--penalty-s", repr(params.penalty_s), "--jpeg-quality", str(params.jpeg_quality)]

@@ -115,6 +115,8 @@ def test_training_job_runs_reports_progress_and_cancels(
             {**body, "session_ids": []},
             {**body, "data": ["/etc"]},  # only sessions of this server, never paths
             {**body, "fold": 5},
+            {**body, "epochs": "2"},  # strict: strings and booleans are not numbers
+            {**body, "seed": True},
         ):
             r = client.post("/api/jobs", json=bad)
             assert r.status_code == 422, (bad, r.text)

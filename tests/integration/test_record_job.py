@@ -82,6 +82,11 @@ def test_bad_record_requests_get_a_clear_4xx(live_server: LiveServer) -> None:
         ({"kind": "record", "laps": 1, "tags": ["Bad Tag"]}, "tags"),
         ({"kind": "record", "laps": 1, "warp": 9}, "warp"),
         ({"kind": "teleport", "laps": 1}, "kind"),
+        ({"kind": "record", "laps": 1, "seed": "5"}, "seed"),  # strict: "5", true, "yes" are not values
+        ({"kind": "record", "laps": 1, "seed": True}, "seed"),
+        ({"kind": "record", "laps": 1, "delay_ms": "100"}, "delay_ms"),
+        ({"kind": "record", "laps": 1, "pipelined": "yes"}, "pipelined"),
+        ({"kind": "record", "laps": 1, "throttle": 0.5}, "ignores it"),  # the teacher drives its own speed
     ]
     for body, word in bad:
         r = httpx.post(url, json=body, headers=h, timeout=10)
