@@ -195,9 +195,8 @@ class _SessionSink:
             self.drain_events()
             if self.frames % self.sync_every == 0:
                 self.writer.sync()
-        except BaseException as exc:  # the loop would only count it: keep it, and the run stops with it
+        except Exception as exc:  # kept, and the run stops with it (after_frame) and raises it: reported once
             self.error = exc
-            raise
 
     def drain_events(self) -> None:
         for event in self.backend.drain_events():
@@ -329,8 +328,10 @@ def record_session(
         with contextlib.suppress(Exception):
             writer.close()
         if isinstance(exc, (OSError, recording.RecordingError, FrameEncodeError)):
+            kept = writer.durable  # what reached the disk: a batch not yet synced is lost with the write
             raise RecordError(
-                f"recording failed at frame {sink.frames}: {exc} (the frames before it are in {staging})"
+                f"recording failed after {sink.frames} frames: {exc}; the {kept} frames made durable before "
+                f"it are in {staging} (`drivelab check` / `drivelab repair` it)"
             ) from exc
         raise
     finally:

@@ -152,7 +152,22 @@ def test_a_failed_write_is_an_error_and_no_session_appears(
     def disk_full(self: recording.SessionWriter) -> int:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(recording.SessionWriter, "sync", disk_full)
-    with pytest.raises(RecordError, match="No space left"):
+    real_sync = recording.SessionWriter.sync
+    syncs = 0
+
+    def full_at_the_third_batch(self: recording.SessionWriter) -> int:
+        nonlocal syncs
+        syncs += 1
+        if syncs >= 3:
+            return disk_full(self)
+        return real_sync(self)
+
+    monkeypatch.setattr(recording.SessionWriter, "sync", full_at_the_third_batch)
+    with pytest.raises(RecordError, match="No space left") as failed:
         record_session(tmp_path, RecordPlan(laps=3, sync_every=10), session_id="full")
     assert [p.name for p in tmp_path.iterdir()] == [f"{STAGING_PREFIX}full"]  # reported, never a session
+    # It says how many frames reached the disk, and that is what a reader finds.
+    assert "after 30 frames:" in str(failed.value) and "the 20 frames made durable" in str(failed.value)
+    monkeypatch.setattr(recording.SessionWriter, "sync", real_sync)
+    with recording.SessionReader(tmp_path / f"{STAGING_PREFIX}full") as r:
+        assert len(r) >= 20
