@@ -23,12 +23,24 @@ from dataclasses import dataclass, field
 
 from drivelab.core import wire
 from drivelab.core.events import Event, EventKind, EventSource, StoredEvent
+from server.budget import LogLimiter
 from server.hub import CarHub
-from server.laps import LAP_EVENT_KINDS, FrameFacts, LapRecord, LapSettings, LapTable, derive_laps
+from server.laps import (
+    LAP_EVENT_KINDS,
+    FrameFacts,
+    LapRecord,
+    LapSettings,
+    LapTable,
+    derive_laps,
+    event_segment,
+)
 
 log = logging.getLogger(__name__)
 
-MAX_STREAM_EVENTS = 20_000  # a live stream keeps the newest this many (a session's table keeps all)
+# A live stream keeps the newest this many lap-related events (hours of laps; a session's table keeps all):
+# the table is derived on the event loop, ~25 us per event.
+MAX_STREAM_EVENTS = 5_000
+LIVE_LAPS_LISTED = 200  # laps a live table lists by default (its statistics cover every lap of the stream)
 FRAME_RING = 2_400  # recent frames kept per car for the lap records' battery (2 min at 20 Hz)
 
 LapListener = Callable[[str, LapRecord], None]  # (car_id, the lap just completed)
@@ -49,6 +61,8 @@ class _Stream:
     session_id: str | None
     initial: LapSettings
     events: list[Event] = field(default_factory=list)
+    appended: int = 0  # events ever appended: with the source and limit, the key of the cached table
+    cache: dict[tuple[int, EventSource | None, int | None], LapTable] = field(default_factory=dict)
 
 
 @dataclass
@@ -79,6 +93,7 @@ class LapTracker:
         self._streams: dict[str, _Stream] = {}
         self._frames: dict[str, _Frames] = {}
         self._listeners: list[LapListener] = []
+        self._log = LogLimiter(log)  # a listener failing on every lap cannot flood the log
         hub.add_event_listener(self._on_event)
         hub.add_frame_listener(self._on_frame)
 
@@ -87,16 +102,32 @@ class LapTracker:
         self._listeners.append(listener)
         return lambda: self._listeners.remove(listener) if listener in self._listeners else None
 
-    def table(self, car_id: str, source: EventSource | None = None) -> LapTable:
-        """The car's live lap table (empty for a car the tracker has seen nothing of)."""
+    def table(
+        self, car_id: str, source: EventSource | None = None, limit: int | None = LIVE_LAPS_LISTED
+    ) -> LapTable:
+        """The car's live lap table (empty for a car the tracker has seen nothing of), listing the newest
+        `limit` laps. Derived once per new event (and source and limit): dashboards asking after every lap
+        share it."""
         stream = self._stream(car_id)
-        frames = self._frames.get(car_id)
-        return derive_laps(
-            stream.events,
-            initial=stream.initial,
-            frames=frames.at_seq if frames is not None else None,
-            source=source,
-        )
+        key = (stream.appended, source, limit)
+        table = stream.cache.get(key)
+        if table is None:
+            frames = self._frames.get(car_id)
+            table = derive_laps(
+                stream.events,
+                initial=stream.initial,
+                frames=frames.at_seq if frames is not None else None,
+                source=source,
+                limit=limit,
+            )
+            stream.cache = {k: v for k, v in stream.cache.items() if k[0] == stream.appended}
+            stream.cache[key] = table
+        return table
+
+    def event_segment(self, car_id: str, index: int) -> str | None:
+        """The car boot of the live stream's event at `index` (an event_index of the car's table)."""
+        events = self._stream(car_id).events
+        return event_segment(events[index]) if 0 <= index < len(events) else None
 
     def placement(self, car_id: str) -> Placement | None:
         """The car's latest frame as the place of an operator's event (None before its first frame)."""
@@ -149,6 +180,7 @@ class LapTracker:
             event = StoredEvent(**event.model_dump(), wall_time=time.time(), segment=link.boot_id)
         stream = self._stream(car_id)
         stream.events.append(event)
+        stream.appended += 1
         if len(stream.events) > MAX_STREAM_EVENTS:
             del stream.events[: len(stream.events) - MAX_STREAM_EVENTS]
         if event.kind != EventKind.LAP or not self._listeners:
@@ -160,5 +192,5 @@ class LapTracker:
         for fn in list(self._listeners):
             try:
                 fn(car_id, done)
-            except Exception:
-                log.exception("lap listener %r failed on car %s", fn, car_id)
+            except Exception as exc:
+                self._log.warning("lap listener %r failed on car %s: %r", fn, car_id, exc)

@@ -35,11 +35,11 @@ import math
 import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 from pydantic import BaseModel, ConfigDict
 
-from drivelab.core.events import Event, EventKind, EventSource, StoredEvent
+from drivelab.core.events import Event, EventKind, EventSource, Scalar, StoredEvent
 
 # Which source a table uses when none is asked for: the first present in the stream.
 LAP_SOURCE_PRIORITY: tuple[EventSource, ...] = (EventSource.SIM, EventSource.DETECTOR, EventSource.OPERATOR)
@@ -166,9 +166,10 @@ class LapTable(BaseModel):
 
     source: EventSource | None  # the lap source used (None: no crossing yet)
     crossings: dict[str, int]  # lap events per source in the stream (each source is kept)
-    current_lap: int  # the lap being driven now: laps + 1
+    current_lap: int  # the lap being driven now: stats.laps + 1
+    first_lap: int  # the number of laps[0]: laps holds the newest `limit` laps (stats cover them all)
     laps: list[LapRecord]
-    infractions: list[InfractionRecord]
+    infractions: list[InfractionRecord]  # the newest `limit`
     stats: LapStats
 
 
@@ -193,11 +194,14 @@ class _Lap:
     settings: LapSettings
     battery_v: float | None
     event_index: int
+    segment: str | None = None  # the car boot of its end crossing
     rejected: str | None = None
     split: bool = False
 
 
-def _segment(event: Event) -> str | None:
+def event_segment(event: Event) -> str | None:
+    """The car boot an event belongs to: a stored car event's segment, or the one an operator's event was
+    placed at (data.segment); None when not known."""
     if isinstance(event, StoredEvent) and event.segment is not None:
         return event.segment
     seg = event.data.get("segment")  # an operator's event names the boot of the frame it was placed at
@@ -223,9 +227,12 @@ def derive_laps(
     initial: LapSettings = LapSettings(),
     frames: FrameLookup | None = None,
     source: EventSource | None = None,
+    limit: int | None = None,
 ) -> LapTable:
     """The lap table of an event stream (a session's events in stored order); `source` picks the lap source
-    (default: choose_source). Positions in `events` are the records' `event_index`."""
+    (default: choose_source). Positions in `events` are the records' `event_index`. `limit`: only the newest
+    that many laps and infractions are listed (the statistics cover all): an answer stays small however
+    long the stream."""
     src = source if source is not None else choose_source(events)
     crossings: dict[str, int] = {}
     laps: list[_Lap] = []
@@ -241,12 +248,12 @@ def derive_laps(
             crossings[e.source] = crossings.get(e.source, 0) + 1
             if e.source != src:
                 continue
-            seg = _segment(e)
+            seg = event_segment(e)
             if last is not None and None not in (seg, last_segment) and seg != last_segment:
                 # The car rebooted (a new segment: its clock and seqs start again): no lap pairs crossings of
                 # two boots. What the old boot had of its unfinished lap is dropped with it.
                 last = None
-                pending = [(j, t) for j, t in pending if _segment(events[j]) in (seg, None)]
+                pending = [(j, t) for j, t in pending if event_segment(events[j]) in (seg, None)]
                 reset = reset_segment in (seg, None) and reset
             last_segment = seg if seg is not None else last_segment
             lap_time = e.lap_time_s
@@ -258,7 +265,7 @@ def derive_laps(
             start_time = last[0] if last is not None else None
             if start_time is None and e.time is not None and lap_time is not None:
                 start_time = e.time - lap_time
-            frame = frames(_segment(e), e.seq) if frames is not None and e.seq is not None else None
+            frame = frames(event_segment(e), e.seq) if frames is not None and e.seq is not None else None
             laps.append(
                 _Lap(
                     source_lap=e.lap,
@@ -272,22 +279,50 @@ def derive_laps(
                     settings=settings,
                     battery_v=frame.battery_v if frame is not None else None,
                     event_index=i,
+                    segment=seg,
                 )
             )
             last, pending, reset = (e.time, e.seq), [], False
         elif e.kind == EventKind.INFRACTION:
             pending.append((i, e.time))
         elif e.kind == EventKind.RESET:
-            reset, reset_segment = True, _segment(e)
+            reset, reset_segment = True, event_segment(e)
         elif e.kind in (EventKind.LAP_REJECT, EventKind.LAP_SPLIT):
-            if e.data.get("source") != src or e.lap is None or not 1 <= e.lap <= len(laps):
-                continue  # another source's table, or a lap that is not there
-            k = e.lap - 1
+            if e.data.get("source") != src:
+                continue  # another source's table
+            k = _target(laps, e)
+            if k is None:
+                continue  # a lap that is not there
             if e.kind == EventKind.LAP_REJECT:
                 laps[k].rejected = e.detail or "rejected by the operator"
             elif e.time is not None and (halves := _split(laps[k], e.time)) is not None:
                 laps[k : k + 1] = list(halves)
-    return _table(src, crossings, laps, pending, events)
+    return _table(src, crossings, laps, events, limit)
+
+
+def lap_identity(lap: LapRecord, segment: str | None) -> dict[str, Scalar]:
+    """What a reject or split event names its lap by, besides its number: the end crossing's car time and
+    boot. A live table that dropped its oldest events numbers laps differently from the session's."""
+    out: dict[str, Scalar] = {"lap_end_time": lap.end_time}
+    if segment is not None:
+        out["lap_segment"] = segment
+    return out
+
+
+def _target(laps: list[_Lap], e: Event) -> int | None:
+    """Index of the lap a reject or split event names: by its end crossing when the event says it, else by
+    its number."""
+    end = e.data.get("lap_end_time")
+    if isinstance(end, float | int) and not isinstance(end, bool):
+        seg = e.data.get("lap_segment")
+        for k in range(len(laps) - 1, -1, -1):
+            lap = laps[k]
+            if lap.end_time == end and (seg is None or lap.segment in (seg, None)):
+                return k
+        return None
+    if e.lap is None or not 1 <= e.lap <= len(laps):
+        return None
+    return e.lap - 1
 
 
 def _reason(lap: _Lap) -> str | None:
@@ -306,67 +341,95 @@ def _table(
     src: EventSource | None,
     crossings: dict[str, int],
     laps: list[_Lap],
-    pending: list[tuple[int, float | None]],
     events: Sequence[Event],
+    limit: int | None,
 ) -> LapTable:
-    records = []
+    rows: list[_Row] = []
     lap_of: dict[int, int] = {}
-    lap_source = src or EventSource.SIM  # laps exist only when a source was chosen
     for n, lap in enumerate(laps, start=1):
         valid = lap.rejected is None and not lap.reset and lap.lap_time_s is not None
+        rows.append(_Row(n, valid, valid and not lap.infractions, lap.lap_time_s))
         for i, _ in lap.infractions:
             lap_of[i] = n
-        s = lap.settings
-        records.append(
-            LapRecord(
-                lap=n,
-                source=lap_source,
-                source_lap=lap.source_lap,
-                start_time=lap.start_time,
-                end_time=lap.end_time,
-                start_seq=lap.start_seq,
-                end_seq=lap.end_seq,
-                lap_time_s=lap.lap_time_s,
-                infractions=len(lap.infractions),
-                infraction_events=[i for i, _ in lap.infractions],
-                valid=valid,
-                clean=valid and not lap.infractions,
-                reason=_reason(lap),
-                split=lap.split,
-                event_index=lap.event_index,
-                mode=s.mode,
-                model_id=s.model_id,
-                throttle=s.throttle,
-                teacher_speed_m_s=s.teacher_speed_m_s,
-                artificial_delay_ms=s.artificial_delay_ms,
-                battery_v=lap.battery_v,
-            )
-        )
+    first = max(1, len(laps) - limit + 1) if limit is not None else 1
+    lap_source = src or EventSource.SIM  # laps exist only when a source was chosen
+    records = [
+        _record(n, lap, rows[n - 1], lap_source) for n, lap in enumerate(laps[first - 1 :], start=first)
+    ]
     current = len(laps) + 1
+    hits = [i for i, e in enumerate(events) if e.kind == EventKind.INFRACTION]
+    shown = hits[-limit:] if limit is not None else hits
     infractions = [
         InfractionRecord(
             event_index=i,
-            source=e.source,
-            time=e.time,
-            seq=e.seq,
+            source=events[i].source,
+            time=events[i].time,
+            seq=events[i].seq,
             lap=lap_of.get(i, current),
-            position=e.position,
-            detail=e.detail,
+            position=events[i].position,
+            detail=events[i].detail,
         )
-        for i, e in enumerate(events)
-        if e.kind == EventKind.INFRACTION
+        for i in shown
     ]
     return LapTable(
         source=src,
         crossings=crossings,
         current_lap=current,
+        first_lap=first,
         laps=records,
         infractions=infractions,
-        stats=lap_stats(records, len(infractions)),
+        stats=lap_stats(rows, len(hits)),
     )
 
 
-def lap_stats(laps: Sequence[LapRecord], infractions: int = 0) -> LapStats:
+class _Row(NamedTuple):
+    """What the statistics need of a lap."""
+
+    lap: int
+    valid: bool
+    clean: bool
+    lap_time_s: float | None
+
+
+def _record(n: int, lap: _Lap, row: _Row, source: EventSource) -> LapRecord:
+    s = lap.settings
+    return LapRecord(
+        lap=n,
+        source=source,
+        source_lap=lap.source_lap,
+        start_time=lap.start_time,
+        end_time=lap.end_time,
+        start_seq=lap.start_seq,
+        end_seq=lap.end_seq,
+        lap_time_s=lap.lap_time_s,
+        infractions=len(lap.infractions),
+        infraction_events=[i for i, _ in lap.infractions],
+        valid=row.valid,
+        clean=row.clean,
+        reason=_reason(lap),
+        split=lap.split,
+        event_index=lap.event_index,
+        mode=s.mode,
+        model_id=s.model_id,
+        throttle=s.throttle,
+        teacher_speed_m_s=s.teacher_speed_m_s,
+        artificial_delay_ms=s.artificial_delay_ms,
+        battery_v=lap.battery_v,
+    )
+
+
+class _StatsRow(Protocol):
+    @property
+    def lap(self) -> int: ...
+    @property
+    def valid(self) -> bool: ...
+    @property
+    def clean(self) -> bool: ...
+    @property
+    def lap_time_s(self) -> float | None: ...
+
+
+def lap_stats(laps: Sequence[_StatsRow], infractions: int = 0) -> LapStats:
     """Mean ± sd, best and best consecutive clean laps over `laps` (numbered consecutively)."""
     valid = [(r.lap, r.lap_time_s) for r in laps if r.valid and r.lap_time_s is not None]
     times = [t for _, t in valid]
@@ -374,8 +437,9 @@ def lap_stats(laps: Sequence[LapRecord], infractions: int = 0) -> LapStats:
     best_run: tuple[float, list[int]] | None = None
     for k in range(len(laps) - CONSECUTIVE + 1):
         run = laps[k : k + CONSECUTIVE]
-        if all(r.clean and r.lap_time_s is not None for r in run):
-            mean = statistics.fmean(r.lap_time_s for r in run if r.lap_time_s is not None)
+        run_times = [r.lap_time_s for r in run if r.clean and r.lap_time_s is not None]
+        if len(run_times) == CONSECUTIVE:
+            mean = math.fsum(run_times) / CONSECUTIVE
             if best_run is None or mean < best_run[0]:
                 best_run = (mean, [r.lap for r in run])
     return LapStats(

@@ -1041,6 +1041,11 @@ class SessionReader:
     def __len__(self) -> int:
         return len(self._offsets)
 
+    @property
+    def event_count(self) -> int:
+        """Events read so far (up to date after refresh())."""
+        return len(self._events)
+
     def events(self) -> list[StoredEvent]:
         """Every durable event of the session, in the order stored."""
         return list(self._events)

@@ -115,7 +115,7 @@ export class LapPanel {
     set(el["lap-button"], "lap", online, "the car is offline");
     set(el["infraction-button"], "infraction", online, "the car is offline");
     set(el["erase-button"], "erase", online && recording, online ? "erasing needs a recording: press Record first" : "the car is offline");
-    const laps = this.table ? this.table.laps.length : 0;
+    const laps = this.table ? this.table.stats.laps : 0;
     set(el["reject-button"], "reject", online && laps > 0, online ? "no lap to reject yet" : "the car is offline");
     set(el["split-button"], "split", online && laps > 0, online ? "no lap to split yet" : "the car is offline");
     el["erase-undo"].disabled = this.busy.has("undo");
@@ -272,7 +272,7 @@ export class LapPanel {
     const node = el["lap-table"];
     this.rendered += 1;
     node.dataset.version = String(this.rendered);
-    node.dataset.laps = String(table.laps.length);
+    node.dataset.laps = String(table.stats.laps);
     node.dataset.infractions = String(table.stats.infractions);
     node.dataset.source = table.source || "";
     delete node.dataset.error;

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
@@ -31,8 +32,8 @@ from server.lap_models import (
     OperatorLapCreate,
     SessionErase,
 )
-from server.lap_tracker import LapTracker, Placement
-from server.laps import LapSettings, LapTable, derive_laps
+from server.lap_tracker import LIVE_LAPS_LISTED, LapTracker, Placement
+from server.laps import LapSettings, LapTable, derive_laps, event_segment, lap_identity
 from server.mark_counts import deleted_count
 from server.models import ERROR_RESPONSES
 from server.recorder import Recorder
@@ -77,23 +78,59 @@ def _meta_settings(meta: rec.SessionMeta) -> LapSettings:
     )
 
 
+SESSION_LAPS_LISTED = 1000  # a session of the paper's size has ~150 laps
+MAX_LAPS_LISTED = 5000
+LimitQuery = Annotated[
+    int, Query(ge=1, le=MAX_LAPS_LISTED, description="list the newest this many laps and infractions")
+]
+
+
 def _session_table(
-    row: SessionRow, readers: SessionReaders, frame_times: FrameTimes, source: EventSource | None
+    row: SessionRow,
+    readers: SessionReaders,
+    frame_times: FrameTimes,
+    source: EventSource | None,
+    limit: int,
 ) -> LapTable:
     """The session's lap table from its durable events and frames (blocking: run in a thread)."""
     with readers.use(row.path) as r, frame_times.use(r) as frames:
-        return derive_laps(r.events(), initial=_meta_settings(r.meta), frames=frames.at_seq, source=source)
+        key = (row.path, r.event_count, len(r), source, limit)
+        with _SESSION_TABLES_LOCK:
+            table = _SESSION_TABLES.get(key)
+        if table is None:
+            events = r.events()
+            table = derive_laps(
+                events, initial=_meta_settings(r.meta), frames=frames.at_seq, source=source, limit=limit
+            )
+            with _SESSION_TABLES_LOCK:
+                _SESSION_TABLES[key] = table
+                while len(_SESSION_TABLES) > 32:
+                    _SESSION_TABLES.pop(next(iter(_SESSION_TABLES)))
+        return table
+
+
+# Session tables derived lately, by (path, events, frames, source, limit): a table is replayed from every
+# event of the session, and dashboards ask again after each lap.
+_SESSION_TABLES: dict[tuple[str, int, int, EventSource | None, int], LapTable] = {}
+_SESSION_TABLES_LOCK = threading.Lock()
 
 
 @router.get("/api/sessions/{session_id}/laps", response_model=LapTable)
 async def session_laps(
-    session_id: str, request: Request, db: DbDep, readers: ReadersDep, source: SourceQuery = None
+    session_id: str,
+    request: Request,
+    db: DbDep,
+    readers: ReadersDep,
+    source: SourceQuery = None,
+    limit: LimitQuery = SESSION_LAPS_LISTED,
 ) -> LapTable:
     """A session's lap table, derived from its stored events: laps with their times, infractions,
     validity and settings, the session's infractions, and mean ± sd, best and best 3 consecutive clean
-    laps."""
+    laps. The newest `limit` laps are listed; the statistics cover all."""
     row = await asyncio.to_thread(_session_row, db, session_id)
-    return await asyncio.to_thread(_session_table, row, readers, _frame_times(request), _source(source))
+    return await asyncio.to_thread(
+        _session_table, row, readers, _frame_times(request), _source(source), limit
+    )
 
 
 MIN_SPLIT_LAP_S = 1.0  # each half of a split lap: a cut a hair after the start would make a 0.1 ms best lap
@@ -139,11 +176,17 @@ async def _record(hub: CarHub, recorder: Recorder, car_id: str, event: Event) ->
 
 
 @router.get("/api/cars/{car_id}/laps", response_model=LapTable)
-async def car_laps(car_id: str, request: Request, hub: HubDep, source: SourceQuery = None) -> LapTable:
+async def car_laps(
+    car_id: str,
+    request: Request,
+    hub: HubDep,
+    source: SourceQuery = None,
+    limit: LimitQuery = LIVE_LAPS_LISTED,
+) -> LapTable:
     """A car's live lap table: its recording session's laps while it records, else those since it last
-    stopped recording (or since the server started)."""
+    stopped recording (or since the server started). The newest `limit` laps are listed."""
     _known_car(hub, car_id)
-    return _tracker(request).table(car_id, _source(source))
+    return _tracker(request).table(car_id, _source(source), limit)
 
 
 @router.post("/api/cars/{car_id}/laps", response_model=LapTable, status_code=status.HTTP_201_CREATED)
@@ -156,7 +199,7 @@ async def operator_lap(
     where = _placed(hub, tracker, car_id)
     mine = tracker.table(car_id, EventSource.OPERATOR)
     started = mine.crossings.get(EventSource.OPERATOR, 0) > 0
-    lap = len(mine.laps) + 1 if started else 0  # the lap this crossing completes (0: the start line)
+    lap = mine.stats.laps + 1 if started else 0  # the lap this crossing completes (0: the start line)
     await _record(hub, recorder, car_id, _event(EventKind.LAP, where, lap=lap, detail=body.detail))
     return tracker.table(car_id)
 
@@ -194,7 +237,10 @@ async def reject_last_lap(
         lap=last.lap,
         seq=last.end_seq,
         detail=body.reason or "rejected by the operator",
-        data={"source": str(table.source)},
+        data={
+            "source": str(table.source),
+            **lap_identity(last, tracker.event_segment(car_id, last.event_index)),
+        },
     )
     await _record(hub, recorder, car_id, event)
     return tracker.table(car_id, table.source)
@@ -228,18 +274,16 @@ async def split_last_lap(
         lap=last.lap,
         time=last.start_time + at,
         detail=f"split {at:.3f} s into the lap",
-        data={"source": str(table.source)},
+        data={
+            "source": str(table.source),
+            **lap_identity(last, tracker.event_segment(car_id, last.event_index)),
+        },
     )
     await _record(hub, recorder, car_id, event)
     return tracker.table(car_id, table.source)
 
 
 # ---- erase the last N seconds ---------------------------------------------------------------------------
-
-
-def _event_segment(event: Event) -> str | None:
-    segment = getattr(event, "segment", None) or event.data.get("segment")
-    return segment if isinstance(segment, str) else None
 
 
 def _window(
@@ -297,7 +341,7 @@ async def _erase(
                 ev = events[index]
                 if ev.time is None:
                     raise HTTPException(status.HTTP_409_CONFLICT, f"event {index} has no time")
-                end, seg, what = ev.time, _event_segment(ev), f"{ev.kind} event {index}"
+                end, seg, what = ev.time, event_segment(ev), f"{ev.kind} event {index}"
             elif before_time is not None:
                 what = f"capture time {before_time}"
             window, seg, end = _window(frames, seconds, end, seg)

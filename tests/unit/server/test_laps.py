@@ -182,3 +182,32 @@ def test_no_lap_pairs_crossings_of_two_car_boots() -> None:
         (0.0, 14.0, None),
     ]
     assert all(lap.lap_time_s is not None and lap.lap_time_s > 0 for lap in laps)
+
+
+def test_a_long_stream_lists_the_newest_laps_and_keeps_its_statistics_over_all() -> None:
+    times = [10.0 + 0.01 * (k % 7) for k in range(500)]
+    table = derive_laps(sim_laps(times), limit=50)
+    assert table.stats.laps == 500 and table.current_lap == 501
+    assert table.first_lap == 451 and [r.lap for r in table.laps] == list(range(451, 501))
+    m, sd = mean_sd(times)
+    assert table.stats.mean_s == pytest.approx(m) and table.stats.sd_s == pytest.approx(sd)
+    assert table.stats.best_s == pytest.approx(10.0) and table.stats.best_lap == 1  # outside the listed ones
+    assert derive_laps(sim_laps(times)).first_lap == 1
+
+
+def test_a_reject_names_its_lap_by_the_end_crossing_where_numbers_differ() -> None:
+    """A live table that dropped its oldest events numbers laps from 1 again: its "last lap" number is not
+    the session's. The lap's end crossing (car time and boot) says which lap is meant."""
+    laps = sim_laps([10.0, 11.0, 12.0])
+    target = derive_laps(laps).laps[2]
+    reject = ev(
+        "lap_reject",
+        "operator",
+        lap=1,  # the number a trimmed live table gave it
+        detail="pushed",
+        data={"source": "sim", "lap_end_time": target.end_time},
+    )
+    table = derive_laps([*laps, reject])
+    assert [r.valid for r in table.laps] == [True, True, False]
+    gone = ev("lap_reject", "operator", lap=3, data={"source": "sim", "lap_end_time": 1.0})  # no such lap
+    assert all(r.valid for r in derive_laps([*laps, gone]).laps)
