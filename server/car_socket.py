@@ -16,12 +16,13 @@ from fastapi import WebSocket, WebSocketDisconnect
 from drivelab.core import wire
 from drivelab.core.errors import CLOSE_SERVER_ERROR
 from server.auth import AuthError
-from server.budget import CLOSE_RATE_LIMITED, RateBudget, RateLimited
+from server.budget import CLOSE_RATE_LIMITED, LogLimiter, RateBudget, RateLimited
 from server.hub import CarHub, CarLink
 
 log = logging.getLogger(__name__)
 
 HELLO_TIMEOUT_S = 5.0
+_refusals = LogLimiter(log)  # sockets without a valid token: whoever floods them cannot flood the log
 
 
 def _reason(text: str) -> str:
@@ -51,14 +52,19 @@ async def car_endpoint(ws: WebSocket) -> None:
     try:
         token_car = tokens.car_for_token(ws.query_params.get("token"))
     except AuthError as exc:
-        log.warning("car socket from %s refused: %s", peer, exc)
+        _refusals.warning("car socket from %s refused: %s", peer, exc)
         await ws.close(wire.CLOSE_AUTH, _reason(str(exc)))
         return
     link: CarLink | None = None
     out: asyncio.Queue[str] = asyncio.Queue()
     sender: asyncio.Task[None] | None = None
     try:
+        # One budget per car, kept across its connections: reconnecting must not refill it.
+        budget = hub.budget_for(token_car, ws.app.state.settings.car_budget)
         first = await asyncio.wait_for(_receive(ws), HELLO_TIMEOUT_S)
+        wait = budget.charge(len(first))
+        if wait > 0:
+            await asyncio.sleep(wait)
         hello = wire.decode_car_message(first)
         if not isinstance(hello, wire.Hello):
             raise wire.MalformedMessage("the first message must be hello")
@@ -66,19 +72,21 @@ async def car_endpoint(ws: WebSocket) -> None:
             raise AuthError(f"this token belongs to car {token_car}, not {hello.car_id}")
         link = await hub.connect(hello, out, lambda code, reason: ws.close(code, reason))
         sender = asyncio.create_task(_sender(ws, out))
-        await _serve(ws, hub, link, out, RateBudget(ws.app.state.settings.car_budget))
+        await _serve(ws, hub, link, out, budget)
     except (wire.WireError, AuthError) as exc:
         who = link.car_id if link else token_car
-        log.warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
+        hub.car_log(token_car).warning("car %s (%s): closing with %d: %s", who, peer, exc.close_code, exc)
         with contextlib.suppress(Exception):
             await ws.close(exc.close_code, _reason(str(exc)))
     except RateLimited as exc:
         who = link.car_id if link else token_car
-        log.warning("car %s (%s): closing with %d: %s", who, peer, CLOSE_RATE_LIMITED, exc)
+        hub.car_log(token_car).warning("car %s (%s): closing with %d: %s", who, peer, CLOSE_RATE_LIMITED, exc)
         with contextlib.suppress(Exception):
             await ws.close(CLOSE_RATE_LIMITED, _reason(str(exc)))
     except TimeoutError:
-        log.warning("car %s (%s): no hello within %.0f s", token_car, peer, HELLO_TIMEOUT_S)
+        hub.car_log(token_car).warning(
+            "car %s (%s): no hello within %.0f s", token_car, peer, HELLO_TIMEOUT_S
+        )
         with contextlib.suppress(Exception):
             await ws.close(wire.CLOSE_MALFORMED, "no hello")
     except WebSocketDisconnect:

@@ -22,7 +22,7 @@ from drivelab.core.errors import ConflictError, DrivelabError
 from drivelab.core.events import CAR_EVENT_KINDS, CAR_EVENT_SOURCES, Event, EventKind, EventSource
 from drivelab.core.recording import RecordingError
 from drivelab.core.viewer import CarsMessage, TargetPublic, encode_viewer_message
-from server.budget import LogLimiter
+from server.budget import BudgetSettings, LogLimiter, RateBudget
 from server.live import LiveFrame, ViewerSink
 from server.recorder import ActiveRecording, Recorder
 
@@ -151,8 +151,25 @@ class CarHub:
         self._ids = itertools.count(1)
         self._prefix = secrets.token_hex(3)
         self._cars_scheduled = False
+        self._budgets: dict[str, RateBudget] = {}  # car id -> its message budget, across connections
+        self._logs: dict[str, LogLimiter] = {}
         self._event_listeners: list[EventListener] = []
         self._frame_listeners: list[FrameListener] = []
+        self._listener_log = LogLimiter(log)
+
+    def car_log(self, car_id: str) -> LogLimiter:
+        """The car's own rate-limited log (one per car token): its connects, closes and events."""
+        limiter = self._logs.get(car_id)
+        if limiter is None:
+            limiter = self._logs[car_id] = LogLimiter(log)
+        return limiter
+
+    def budget_for(self, car_id: str, settings: BudgetSettings) -> RateBudget:
+        """The car's message and byte budget (one per car token, so at most one per known car)."""
+        budget = self._budgets.get(car_id)
+        if budget is None:
+            budget = self._budgets[car_id] = RateBudget(settings)
+        return budget
 
     def add_event_listener(self, listener: EventListener) -> None:
         """Call listener(car_id, event) for every new car event and every server-made event."""
@@ -162,13 +179,14 @@ class CarHub:
         """Call listener(car_id, header) for every new (not resent) frame of a car."""
         self._frame_listeners.append(listener)
 
-    @staticmethod
-    def _notify(listeners: Sequence[Callable[[str, T], None]], car_id: str, item: T) -> None:
+    def _notify(self, listeners: Sequence[Callable[[str, T], None]], car_id: str, item: T) -> None:
         for fn in listeners:
             try:
                 fn(car_id, item)
-            except Exception:
-                log.exception("listener %r failed on %s of car %s", fn, type(item).__name__, car_id)
+            except Exception as exc:  # logged through the limiter: a listener failing on every frame
+                self._listener_log.warning(
+                    "listener %r failed on %s of car %s: %r", fn, type(item).__name__, car_id, exc
+                )
 
     async def start(self) -> None:
         self._tasks = [
@@ -197,13 +215,13 @@ class CarHub:
         await self.recorder.resume(hello.car_id)
         link = self.cars.get(hello.car_id)
         if link is not None and link.connected and link.close is not None:
-            log.warning("car %s: new connection replaces the old one", hello.car_id)
+            link.log.warning("car %s: new connection replaces the old one", hello.car_id)
             old_close = link.close
             self._drop_link(link)
             with contextlib.suppress(Exception):
                 await old_close(CLOSE_REPLACED, "replaced by a new connection of this car")
         if link is None:
-            link = CarLink(hello.car_id)
+            link = CarLink(hello.car_id, log=self.car_log(hello.car_id))
             self.cars[hello.car_id] = link
         link.backend = hello.backend
         link.track = hello.track
@@ -218,7 +236,7 @@ class CarHub:
         link.close = close
         link.last_seen = time.time()
         link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
-        log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
+        link.log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
         return link
 
@@ -236,7 +254,7 @@ class CarHub:
         if link.out is out:
             self._drop_link(link)
             self._gone_since[link.car_id] = time.monotonic()
-            log.info("car %s disconnected", link.car_id)
+            link.log.info("car %s disconnected", link.car_id)
             self.broadcast_cars()
 
     def on_frame(self, link: CarLink, frame: wire.Frame) -> None:

@@ -371,3 +371,34 @@ def test_a_replaced_connection_no_longer_speaks_for_the_car(live_server: LiveSer
         return sid
 
     asyncio.run(run())
+
+
+def test_reconnecting_does_not_refill_a_cars_budget(server_factory: Callable[..., LiveServer]) -> None:
+    """One budget per car, kept across its connections: a car that reconnected before each burst used to get
+    a fresh one every time (18,000 messages/s through a 400/s budget in a review)."""
+    server = server_factory(car_messages_per_s=50.0, car_close_after_s=60.0)  # burst 100, then 50/s
+    connections, pings = 6, 50
+
+    async def run() -> float:
+        t0 = time.monotonic()
+        for k in range(connections):
+            pongs = 0
+
+            def on_message(msg: wire.ServerMessage, _t: float) -> None:
+                nonlocal pongs
+                pongs += isinstance(msg, wire.Pong)
+
+            async with WireCar(
+                server.car_url("car-rc"), "car-rc", boot_id=f"b{k}", on_message=on_message
+            ) as car:
+                assert car.ws is not None
+                for _ in range(pings):
+                    await car.ws.send(wire.encode_car_message(wire.Ping(t=time.monotonic())))
+                async with asyncio.timeout(30):
+                    while pongs < pings:  # the server read them all
+                        await asyncio.sleep(0.01)
+        return time.monotonic() - t0
+
+    elapsed = asyncio.run(run())
+    # 300 pings and 6 hellos: 100 at once, the other ~206 at 50/s. A fresh budget per connection: ~0.5 s.
+    assert elapsed > 3.0, f"{connections * pings} pings read in {elapsed:.2f} s: the budget was refilled"
