@@ -182,6 +182,11 @@ def adopt_all(db: Database, sessions_dir: Path) -> AdoptReport:
             continue  # registered meanwhile: nothing to do
         except AdoptionError as exc:
             report.problems.append(AdoptProblem(path.name, str(exc)))
+        except Exception as exc:  # whatever a hostile folder holds, it must not stop the server starting
+            log.exception("sessions/%s: could not be adopted", path.name)
+            report.problems.append(
+                AdoptProblem(path.name, f"could not be adopted: {type(exc).__name__}: {exc}")
+            )
     return report
 
 

@@ -110,6 +110,8 @@ def _json_line(text: str, where: str) -> Any:
         return json.loads(text)
     except ValueError as exc:
         raise TubError(f"{where}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise TubError(f"{where}: JSON nested too deeply") from None
 
 
 def _read_manifest(path: Path) -> tuple[list[str], list[str], dict[str, Any], dict[str, Any], dict[str, Any]]:

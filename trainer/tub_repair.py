@@ -120,7 +120,7 @@ class TubScan:
 def _loads(data: bytes) -> Any:
     try:
         return json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
+    except (UnicodeDecodeError, ValueError, RecursionError):
         return UNREADABLE
 
 

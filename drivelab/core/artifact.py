@@ -233,6 +233,8 @@ def parse_card(data: bytes | str) -> ModelCard:
     """card.json text -> checked card; raises CardError."""
     try:
         return validate_card(json.loads(data))
+    except RecursionError:
+        raise CardError("card.json is nested too deeply") from None
     except (UnicodeDecodeError, ValueError) as exc:
         if isinstance(exc, CardError):
             raise

@@ -154,6 +154,7 @@ FRAME_COLUMNS: dict[str, str] = {
 # (`GET /api/sessions?tag=slow`, `drivelab train --tag slow`); docs/metadata.md is the how-to.
 TAG_PATTERN = r"^[a-z0-9][a-z0-9_.:-]{0,31}$"  # lowercase: "Slow" and "slow" would be two tags otherwise
 MAX_TAGS = 16
+MAX_ID_CHARS = 200  # ids, mode, model id and track name in session.json
 MAX_NAME_CHARS = 120
 MAX_NOTES_CHARS = 10_000
 # The speed labels the paper's tables use; any other label of TAG_PATTERN ("1.2mps", "fast-battery-low") is
@@ -232,6 +233,20 @@ class SessionMeta:
         check_text(self.notes, "notes", MAX_NOTES_CHARS)
         if self.pipelined is not None and not isinstance(self.pipelined, bool):
             raise ValueError(f"pipelined must be true, false or null, got {self.pipelined!r}")
+        for field_name in ("session_id", "car_id", "source"):
+            check_text(getattr(self, field_name), field_name, MAX_ID_CHARS, one_line=True)
+        for field_name in ("mode", "model_id", "track"):
+            value = getattr(self, field_name)
+            if value is not None:
+                check_text(value, field_name, MAX_ID_CHARS, one_line=True)
+        for field_name in ("created_at", "throttle", "artificial_delay_ms", "teacher_speed_m_s"):
+            value = getattr(self, field_name)
+            if value is not None and not (
+                isinstance(value, float | int) and not isinstance(value, bool) and math.isfinite(value)
+            ):
+                raise ValueError(f"{field_name} must be a finite number or null, got {value!r}")
+        if not isinstance(self.provenance, dict):
+            raise ValueError(f"provenance must be an object, got {type(self.provenance).__name__}")
 
     def to_json(self) -> dict[str, Any]:
         return {"format_version": FORMAT_VERSION, **asdict(self), "tags": list(self.tags)}
@@ -255,17 +270,17 @@ class SessionMeta:
                 raise TypeError(f"tags must be a list, got {type(tags).__name__}")
             name, speed_label, track = data.get("name"), data.get("speed_label"), data.get("track")
             return cls(
-                session_id=str(data["session_id"]),
-                car_id=str(data["car_id"]),
-                created_at=float(data["created_at"]),
-                source=str(data["source"]),
+                session_id=data["session_id"],
+                car_id=data["car_id"],
+                created_at=data["created_at"],
+                source=data["source"],
                 mode=data.get("mode"),
                 model_id=data.get("model_id"),
                 throttle=_opt_float(data.get("throttle")),
                 artificial_delay_ms=_opt_float(data.get("artificial_delay_ms")),
                 teacher_speed_m_s=_opt_float(data.get("teacher_speed_m_s")),
                 pipelined=data.get("pipelined"),
-                track=None if track is None else str(track),
+                track=track,
                 name=name,
                 notes=notes,
                 tags=tuple(tags),
@@ -296,7 +311,12 @@ class SessionLabels:
 
 
 def _opt_float(v: Any) -> float | None:
-    return None if v is None else float(v)
+    """A JSON number (or null) as a float; "0.3", true and NaN are refused (ValueError)."""
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, float | int) or not math.isfinite(v):
+        raise ValueError(f"expected a finite number or null, got {v!r}")
+    return float(v)
 
 
 def _atomic_write_json(path: Path, data: Any) -> None:
@@ -518,7 +538,7 @@ def _frame_key(raw: bytes) -> tuple[str, int] | None:
     """(segment, seq) of a stored frame header, or None if the bytes are not one."""
     try:
         h = json.loads(raw)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     if not isinstance(h, dict):
         return None
@@ -566,7 +586,7 @@ def read_v1_deleted(path: str | os.PathLike[str]) -> frozenset[int]:
         data = json.loads(p.read_bytes())
     except FileNotFoundError:
         return frozenset()
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         raise RecordingError(f"unreadable {p}: {exc}") from exc
     marks = data.get("deleted") if isinstance(data, dict) else None
     if not isinstance(marks, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in marks):
@@ -689,8 +709,10 @@ def read_meta(path: str | os.PathLike[str]) -> SessionMeta:
         return SessionMeta.from_json(json.loads(p.read_bytes()))
     except FileNotFoundError as exc:
         raise SessionNotFoundError(f"no session at {p.parent} (missing {META_FILE})") from exc
-    except (ValueError, AttributeError) as exc:
+    except (ValueError, AttributeError, TypeError) as exc:
         raise RecordingError(f"unreadable {p}: {exc}") from exc
+    except RecursionError:  # nested deeper than Python's json parses: hostile, not a session
+        raise RecordingError(f"unreadable {p}: JSON nested too deeply") from None
 
 
 def write_meta(path: str | os.PathLike[str], meta: SessionMeta) -> None:
@@ -1205,7 +1227,7 @@ def _newer_format(p: Path) -> bool:
     """session.json parses and names a format newer than this code reads."""
     try:
         data = json.loads((p / META_FILE).read_bytes())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return False
     version = data.get("format_version") if isinstance(data, dict) else None
     return isinstance(version, int) and not isinstance(version, bool) and version > FORMAT_VERSION

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 
 from fastapi import APIRouter
 
@@ -16,6 +17,8 @@ from server.adoption import (
 )
 from server.deps import DbDep, Operator, RecorderDep, SettingsDep
 from server.models import ERROR_RESPONSES, AdoptProblemPublic, AdoptPublic, SessionPublic
+
+log = logging.getLogger(__name__)
 
 router = APIRouter(
     prefix="/api/sessions", tags=["sessions"], dependencies=Operator, responses=ERROR_RESPONSES
@@ -38,6 +41,9 @@ async def adopt_sessions(db: DbDep, recorder: RecorderDep, settings: SettingsDep
             continue
         except AdoptionError as exc:
             problems.append(AdoptProblem(path.name, str(exc)))
+        except Exception as exc:  # a hostile folder is reported, and the others are still adopted
+            log.exception("sessions/%s: could not be adopted", path.name)
+            problems.append(AdoptProblem(path.name, f"could not be adopted: {type(exc).__name__}: {exc}"))
     return AdoptPublic(
         adopted=[SessionPublic.from_row(row) for row in adopted],
         problems=[AdoptProblemPublic(folder=p.folder, detail=p.detail) for p in problems],

@@ -148,3 +148,10 @@ def _zip(files: dict[str, bytes]) -> bytes:
         for name, data in files.items():
             z.writestr(name, data)
     return buf.getvalue()
+
+
+def test_a_card_nested_too_deeply_is_a_card_error() -> None:
+    from drivelab.core.artifact import CardError, parse_card
+
+    with pytest.raises(CardError, match="nested too deeply"):
+        parse_card('{"a": ' + "[" * 100_000 + "]" * 100_000 + "}")

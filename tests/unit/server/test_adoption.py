@@ -60,3 +60,46 @@ def test_symlinks_and_folders_of_a_taken_id_are_reported_not_adopted(tmp_path: P
     assert "symbolic link" in why["s-link"]
     assert "taken by a deleted session" in why["s-taken"]
     db.close()
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("mode", {"x": 1}),
+        ("model_id", [1, 2]),
+        ("track", "t" * 5000),
+        ("throttle", "nan"),
+        ("throttle", "0.3"),
+        ("created_at", True),
+        ("car_id", 7),
+        ("deep", "NESTED"),
+    ],
+)
+def test_a_hostile_session_json_is_reported_and_the_others_adopted(
+    field: str, value: object, tmp_path: Path
+) -> None:
+    """A folder whose session.json holds a dict for its mode (or a 200k-deep array) used to stop the server
+    at start-up (sqlite could not bind the dict; RecursionError)."""
+    import json
+
+    from server.adoption import adopt_all
+    from server.db import Database
+
+    sessions = tmp_path / "sessions"
+    _write(sessions / "s-bad", [("b1", 1.0), ("b1", 1.05)])
+    _write(sessions / "s-good", [("b1", 1.0), ("b1", 1.05)])
+    meta_path = sessions / "s-bad" / rec.META_FILE
+    if value == "NESTED":
+        text = meta_path.read_text().rstrip().rstrip("}") + ', "deep": ' + "[" * 200_000 + "]" * 200_000 + "}"
+        meta_path.write_text(text)
+    else:
+        meta = json.loads(meta_path.read_text())
+        meta[field] = value
+        meta_path.write_text(json.dumps(meta))
+    with pytest.raises(rec.RecordingError):
+        rec.read_meta(sessions / "s-bad")
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    report = adopt_all(db, sessions)
+    assert [r.id for r in report.adopted] == ["s-good"]
+    assert [p.folder for p in report.problems] == ["s-bad"]
+    db.close()
