@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 Control = Literal["throttle", "teacher_speed"]
 # The lap source a car's laps are taken from: the first that car reports in this order wins.
 LAP_SOURCE_RANK: dict[str, int] = {EventSource.SIM: 0, EventSource.DETECTOR: 1, EventSource.OPERATOR: 2}
+MAX_PENDING_LAPS = 16  # lap events waiting for their frames; more: crossings ahead of every frame
+MAX_SAMPLES = 8192  # odometer samples per car: ~7 min at 20 Hz, longer than any lap worth tuning
 RECENT_SPEED_FRAMES = 400  # ~20 s at 20 Hz: the car's top speed of late, to see a target it cannot reach
 SPEED_LIMITS_M_S = (0.05, 6.0)  # set_pilot_options.teacher_speed_m_s
 
@@ -184,8 +186,11 @@ class LapTimeTuner:
             car.unclean_at = t  # a gap in the frames: the distance over it is unknown
         car.samples.append((t, car.odometer))
         keep_from = car.lap_start if car.lap_start is not None else t - 60.0
-        if len(car.samples) > 4096 or car.samples[0][0] < keep_from - 5.0:
+        if len(car.samples) > MAX_SAMPLES or car.samples[0][0] < keep_from - 5.0:
             del car.samples[: bisect.bisect_left(car.samples, (keep_from - 1.0, -math.inf))]
+        if len(car.samples) > MAX_SAMPLES:  # a lap longer than the samples kept: not judged
+            del car.samples[: len(car.samples) - MAX_SAMPLES // 2]
+            car.unclean_at = t
         if speed < self.settings.stopped_speed_m_s:
             car.unclean_at = t  # a stop in the lap (a reset, a wall hit's penalty): its time says nothing
         control = self._control(link)
@@ -219,6 +224,9 @@ class LapTimeTuner:
             car.lap_source, car.window = event.source, None
             car.pending, car.lap_start, car.profile = [], None, None  # laps of the new source start now
         if event.source == car.lap_source:
+            if len(car.pending) >= MAX_PENDING_LAPS:  # crossings ahead of every frame: not a real car's
+                car.pending.clear()
+                car.unclean_at, car.lap_start = car.last_time(), None  # judge nothing until laps make sense
             car.pending.append(event)
             last = car.last_time()
             if last is not None and event.time <= last:  # its frames are in already
@@ -247,6 +255,10 @@ class LapTimeTuner:
             self._publish(car_id, link)
             return
         distance = d1 - d0
+        if distance <= 0.0 or lap_time <= 0.0:  # nothing driven, or a crossing at the same instant
+            car.status, car.reason = "waiting", f"lap {event.lap} not judged: no distance or time in it"
+            self._publish(car_id, link)
+            return
         corrected = car.corrected_at is not None and start < car.corrected_at <= end
         if not corrected:  # a lap corrected half-way is no profile of either setting
             i, j = (
@@ -350,6 +362,10 @@ class LapTimeTuner:
                 return False
             step = max(-s.max_speed_step_m_s, min(s.max_speed_step_m_s, old_speed * factor - old_speed))
             new = max(SPEED_LIMITS_M_S[0], min(SPEED_LIMITS_M_S[1], old_speed + step))
+            if new == old_speed:
+                car.status, car.reason = "holding", f"{head}: at the teacher speed limit {new:.2f} m/s"
+                self._publish(car_id, link)
+                return False
             reached = max(car.recent_speeds, default=None)
             if new > old_speed and reached is not None and old_speed > reached + s.max_speed_step_m_s:
                 # The car does not reach the speed it is asked for (max throttle, a flat battery): a higher

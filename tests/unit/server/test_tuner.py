@@ -239,3 +239,32 @@ def test_a_lap_with_a_stop_in_it_is_not_judged_and_clearing_the_target_stops_it(
         assert [e.detail for e in hub.events if e.source == EventSource.OPERATOR][-1] == "target cleared"
 
     asyncio.run(run())
+
+
+def test_hostile_lap_streams_stay_bounded_and_raise_nothing() -> None:
+    """Crossings dated after every frame waited in an unbounded list (100k of them: 143 MB); crossings at
+    one instant divided by a zero distance on every event."""
+    from server.tuner import MAX_PENDING_LAPS
+
+    async def run() -> None:
+        hub, tuner, car = setup(driving(teacher_throttle="speed_plan", throttle_source="speed_plan"))
+        tuner.set_target("c", speed_m_s=1.5)
+        await car.drive(3)
+        state = tuner._cars["c"]
+        for k in range(5000):  # far ahead of the car's frames
+            lap = Event(
+                kind=EventKind.LAP, source=EventSource.SIM, time=1e6 + k, lap=100 + k, lap_time_s=10.0
+            )
+            for fn in hub.event_listeners:
+                fn("c", lap)
+        assert len(state.pending) <= MAX_PENDING_LAPS
+        same = Event(kind=EventKind.LAP, source=EventSource.SIM, time=car.t, lap=1, lap_time_s=10.0)
+        state.pending.clear()
+        for _ in range(50):  # at the car's latest frame, again and again
+            for fn in hub.event_listeners:
+                fn("c", same)
+        await car.drive(2)  # and it goes on tuning
+        public = tuner.target("c")
+        assert public is not None and public.status in ("holding", "waiting")
+
+    asyncio.run(run())
