@@ -152,6 +152,7 @@ class CarHub:
         self._prefix = secrets.token_hex(3)
         self._cars_scheduled = False
         self._budgets: dict[str, RateBudget] = {}  # car id -> its message budget, across connections
+        self._max_throttle: dict[str, float] = {}  # car id -> the operator's last acked max throttle
         self._logs: dict[str, LogLimiter] = {}
         self._event_listeners: list[EventListener] = []
         self._frame_listeners: list[FrameListener] = []
@@ -236,6 +237,15 @@ class CarHub:
         link.close = close
         link.last_seen = time.time()
         link.send(wire.encode_server_message(wire.Heartbeat(server_time=time.time())))  # arm its watchdog now
+        cap = self._max_throttle.get(hello.car_id)
+        if cap is not None and hello.state.max_throttle > cap:
+            # A restarted car starts at its own cap: the operator's lower one holds until changed.
+            self.post_command(
+                hello.car_id,
+                wire.SetMaxThrottle(max_throttle=cap),
+                source=EventSource.SERVER,
+                detail="the operator's max throttle, re-applied after the car reconnected",
+            )
         link.log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
         return link
@@ -415,6 +425,8 @@ class CarHub:
         kind = COMMAND_EVENTS.get(command.kind)
         if kind is None or fut.cancelled() or not fut.result().ok:
             return
+        if isinstance(command, wire.SetMaxThrottle):
+            self._max_throttle[car_id] = command.max_throttle  # re-applied when the car comes back
         data = command.model_dump(mode="json", exclude={"kind"}, exclude_none=True)
         self.record_event(car_id, Event(kind=kind, source=source, data=data, detail=detail[:1000]))
 

@@ -187,3 +187,20 @@ def test_a_model_load_is_pending_then_waited_for(server_factory: Callable[..., L
             assert (await client.get(f"/api/cars/car-l/commands/{pending['command_id']}")).status_code == 404
 
     asyncio.run(run())
+
+
+def test_the_operators_max_throttle_is_reapplied_when_the_car_comes_back(live_server: LiveServer) -> None:
+    """A restarted car starts at its own cap (1.0 by default): the operator's 0.3 used to be lost."""
+
+    async def run() -> None:
+        async with httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as c:
+            async with WireCar(live_server.car_url("car-cap"), "car-cap", boot_id="b1") as car:
+                r = await c.post(
+                    "/api/cars/car-cap/commands", json={"kind": "set_max_throttle", "max_throttle": 0.3}
+                )
+                assert r.status_code == 200, r.text
+            async with WireCar(live_server.car_url("car-cap"), "car-cap", boot_id="b2") as car:
+                command = await car.wait_command("set_max_throttle")
+                assert command.command == wire.SetMaxThrottle(max_throttle=0.3)
+
+    asyncio.run(run())
