@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+from typing import Any
 
 import httpx
+import pytest
 
 from drivelab.core import recording as rec
 from drivelab.core import wire
@@ -169,3 +171,28 @@ def test_bad_metadata_is_refused_with_the_one_error_shape(live_server: LiveServe
         patch = spec["paths"]["/api/sessions/{session_id}"]["patch"]
         assert {"200", "401", "404", "422"} <= set(patch["responses"])
         assert "SessionUpdate" in json.dumps(patch["requestBody"])
+
+
+@pytest.mark.parametrize(
+    ("source", "throttle", "teacher_speed"),
+    [("speed_plan", None, 0.8), ("constant", 0.3, None), ("model", None, None)],
+)
+def test_a_session_stores_the_throttle_and_teacher_speed_only_where_they_are_in_force(
+    live_server: LiveServer, source: str, throttle: float | None, teacher_speed: float | None
+) -> None:
+    """The teacher on its speed plan ignores the constant throttle (sessions stored 0.3 for it)."""
+    state = _teacher_state().model_copy(update={"throttle_source": source})
+    car_id = f"car-{source.replace('_', '-')}"
+
+    async def run() -> dict[str, Any]:
+        async with (
+            WireCar(live_server.car_url(car_id), car_id, state=state) as car,
+            httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as client,
+        ):
+            await car.wait_registered()
+            r = await client.post("/api/sessions", json={"car_id": car_id})
+            assert r.status_code == 201, r.text
+            return dict(r.json())
+
+    s = asyncio.run(run())
+    assert (s["throttle"], s["teacher_speed_m_s"]) == (throttle, teacher_speed)
