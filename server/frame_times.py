@@ -38,6 +38,7 @@ class SessionFrames:
     pose: list[tuple[float, float] | None] = field(default_factory=list)
     by_segment: dict[str, list[int]] = field(default_factory=dict)  # segment -> its indexes, seq order
     lock: threading.Lock = field(default_factory=threading.Lock)
+    _by_time: dict[str, tuple[list[float], list[int], int]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.seqs)
@@ -76,15 +77,26 @@ class SessionFrames:
     def in_times(self, start: float, stop: float, segment: str | None, *, closed: bool = False) -> list[int]:
         """Indexes of the frames captured in [start, stop) ([start, stop] when `closed`), in `segment` (None:
         every segment), by capture time (frames need not be in time order: a resend, a clock step)."""
-        out = []
-        for seg, idx in self.by_segment.items():
+        out: list[int] = []
+        for seg in self.by_segment:
             if segment is not None and seg != segment:
                 continue
-            for i in idx:
-                t = self.times[i]
-                if start <= t < stop or (closed and t == stop):
-                    out.append(i)
+            times, order = self._time_order(seg)
+            lo = bisect.bisect_left(times, start)
+            hi = bisect.bisect_right(times, stop) if closed else bisect.bisect_left(times, stop)
+            out.extend(order[lo:hi])
         return sorted(out)
+
+    def _time_order(self, segment: str) -> tuple[list[float], list[int]]:
+        """The segment's frames sorted by capture time (unknown times left out), kept until it grows: a mark
+        of many time ranges is a bisection per range, not a pass over every frame."""
+        idx = self.by_segment[segment]
+        cached = self._by_time.get(segment)
+        if cached is None or cached[2] != len(idx):
+            order = sorted((i for i in idx if not math.isnan(self.times[i])), key=self.times.__getitem__)
+            cached = ([self.times[i] for i in order], order, len(idx))
+            self._by_time[segment] = cached
+        return cached[0], cached[1]
 
 
 class FrameTimes:

@@ -76,3 +76,20 @@ def test_deleted_count_follows_the_marks(tmp_path: Path) -> None:
     assert deleted_count(path, 20) == 5
     assert deleted_count(path, 5) == 1  # of the first 5 frames only index 2 is marked
     assert deleted_count(tmp_path / "gone", 5) == 0
+
+
+def test_time_ranges_find_frames_out_of_time_order_and_skip_unknown_times() -> None:
+    from server.frame_times import SessionFrames
+
+    f = SessionFrames()
+    times = [1.0, 1.1, 1.05, float("nan"), 1.2, 1.3]  # a resend out of order, a frame without a time
+    f.times, f.segments, f.seqs = times, ["a"] * 4 + ["b"] * 2, [1, 2, 3, 4, 1, 2]
+    f.by_segment = {"a": [0, 1, 2, 3], "b": [4, 5]}
+    assert f.in_times(1.0, 1.1, None) == [0, 2]
+    assert f.in_times(1.0, 1.1, "a", closed=True) == [0, 1, 2]
+    assert f.in_times(1.15, 2.0, None) == [4, 5] and f.in_times(1.15, 2.0, "a") == []
+    f.times.append(1.15)
+    f.segments.append("a")
+    f.seqs.append(5)
+    f.by_segment["a"].append(6)  # the session grew: the time order is rebuilt
+    assert f.in_times(1.15, 2.0, "a") == [6]
