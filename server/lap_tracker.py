@@ -159,8 +159,8 @@ class LapTracker:
         return LapSettings(
             mode=st.mode,
             model_id=st.model_id,
-            throttle=st.throttle,
-            teacher_speed_m_s=st.teacher_speed_m_s,
+            throttle=st.throttle_in_force(),  # what a session started now stores (server.recorder)
+            teacher_speed_m_s=st.teacher_speed_in_force(),
             artificial_delay_ms=st.artificial_delay_ms,
         )
 

@@ -202,15 +202,9 @@ class Recorder:
                 source=source,
                 mode=state.mode if state else None,
                 model_id=state.model_id if state else None,
-                # The settings in force: the constant throttle only where it decides the throttle, the
-                # teacher's speed only where its speed plan does (a car that does not say: as it reports).
-                throttle=state.throttle if state and state.throttle_source in ("constant", None) else None,
+                throttle=state.throttle_in_force() if state else None,  # the settings in force only
                 artificial_delay_ms=state.artificial_delay_ms if state else None,
-                teacher_speed_m_s=(
-                    state.teacher_speed_m_s
-                    if state and state.throttle_source in ("speed_plan", None)
-                    else None
-                ),
+                teacher_speed_m_s=state.teacher_speed_in_force() if state else None,
                 pipelined=state.pipelined if state else None,
                 track=track,
                 name=labels.name,

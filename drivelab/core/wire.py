@@ -142,6 +142,15 @@ class CarState(_Msg):
     teacher_throttle: TeacherThrottle | None = None
     throttle_source: ThrottleSource | None = None
 
+    def throttle_in_force(self) -> float | None:
+        """The constant throttle where it decides the throttle (None elsewhere; as reported by a car that
+        does not say its throttle source)."""
+        return self.throttle if self.throttle_source in ("constant", None) else None
+
+    def teacher_speed_in_force(self) -> float | None:
+        """The teacher's target speed where its speed plan decides the throttle (None elsewhere)."""
+        return self.teacher_speed_m_s if self.throttle_source in ("speed_plan", None) else None
+
 
 # ---- car -> server ---------------------------------------------------------------------------------------
 
