@@ -67,9 +67,10 @@ class LapSettings:
 
     mode: str | None = None
     model_id: str | None = None
-    throttle: float | None = None
-    teacher_speed_m_s: float | None = None
+    throttle: float | None = None  # the operator's constant throttle, as last set (in force or not)
+    teacher_speed_m_s: float | None = None  # the teacher's target speed, as last set
     artificial_delay_ms: float | None = None
+    teacher_throttle: str | None = None  # "speed_plan" | "constant" once an event said so (None: not known)
 
     def after(self, event: Event) -> LapSettings:
         """These settings once `event` has happened (unchanged by events that set nothing)."""
@@ -80,11 +81,30 @@ class LapSettings:
             return replace(self, throttle=_number(d.get("throttle")))
         if event.kind == EventKind.DELAY and _number(d.get("artificial_delay_ms")) is not None:
             return replace(self, artificial_delay_ms=_number(d.get("artificial_delay_ms")))
-        if event.kind == EventKind.PILOT_OPTIONS and _number(d.get("teacher_speed_m_s")) is not None:
-            return replace(self, teacher_speed_m_s=_number(d.get("teacher_speed_m_s")))
+        if event.kind == EventKind.PILOT_OPTIONS:
+            out = self
+            if _number(d.get("teacher_speed_m_s")) is not None:
+                out = replace(out, teacher_speed_m_s=_number(d.get("teacher_speed_m_s")))
+            if d.get("teacher_throttle") in ("speed_plan", "constant"):
+                out = replace(out, teacher_throttle=str(d["teacher_throttle"]))
+            return out
         if event.kind == EventKind.MODEL and event.detail:
             return replace(self, model_id=event.detail)
         return self
+
+    def throttle_source(self) -> str | None:
+        """What decides the throttle (as wire.CarState.throttle_source); None when the stream does not say."""
+        if self.mode == "teacher":
+            return self.teacher_throttle
+        return {"user": "user", "pilot_steering": "constant", "pilot": "model"}.get(self.mode or "")
+
+    def in_force(self) -> tuple[float | None, float | None]:
+        """(constant throttle, teacher speed) where each decides the throttle; both where it is not known."""
+        source = self.throttle_source()
+        return (
+            self.throttle if source in ("constant", None) else None,
+            self.teacher_speed_m_s if source in ("speed_plan", None) else None,
+        )
 
 
 def _number(v: object) -> float | None:
@@ -393,6 +413,7 @@ class _Row(NamedTuple):
 
 def _record(n: int, lap: _Lap, row: _Row, source: EventSource) -> LapRecord:
     s = lap.settings
+    throttle, teacher_speed = s.in_force()
     return LapRecord(
         lap=n,
         source=source,
@@ -411,8 +432,8 @@ def _record(n: int, lap: _Lap, row: _Row, source: EventSource) -> LapRecord:
         event_index=lap.event_index,
         mode=s.mode,
         model_id=s.model_id,
-        throttle=s.throttle,
-        teacher_speed_m_s=s.teacher_speed_m_s,
+        throttle=throttle,
+        teacher_speed_m_s=teacher_speed,
         artificial_delay_ms=s.artificial_delay_ms,
         battery_v=lap.battery_v,
     )

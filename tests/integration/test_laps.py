@@ -86,7 +86,8 @@ def test_laps_and_infractions_of_every_source_reject_and_split(live_server: Live
             assert [r["lap_time_s"] for r in laps] == LAP_TIMES
             assert [r["infractions"] for r in laps] == [0, 0, 1, 0, 0]
             assert [r["battery_v"] for r in laps] == [8.0 - 0.1 * k for k in range(5)]
-            assert [r["mode"] for r in laps] == ["user"] * 5 and laps[0]["throttle"] == 0.3
+            # in user mode the remote user decides the throttle: no constant throttle is in force
+            assert [r["mode"] for r in laps] == ["user"] * 5 and laps[0]["throttle"] is None
             stats = session_table["stats"]
             m, sd = mean_sd(LAP_TIMES)
             assert math.isclose(stats["mean_s"], m) and math.isclose(stats["sd_s"], sd)

@@ -211,3 +211,29 @@ def test_a_reject_names_its_lap_by_the_end_crossing_where_numbers_differ() -> No
     assert [r.valid for r in table.laps] == [True, True, False]
     gone = ev("lap_reject", "operator", lap=3, data={"source": "sim", "lap_end_time": 1.0})  # no such lap
     assert all(r.valid for r in derive_laps([*laps, gone]).laps)
+
+
+def test_a_lap_shows_the_throttle_and_teacher_speed_in_force_after_mid_session_changes() -> None:
+    """Switching from pilot_steering to the teacher's speed plan hands the throttle to the teacher: the lap
+    record used to go on showing the constant throttle (and never the teacher speed)."""
+    events = [
+        ev("lap", time=10.0, lap_time_s=10.0, seq=20),
+        ev("mode", "operator", data={"mode": "teacher"}),
+        ev("pilot_options", "operator", data={"teacher_throttle": "speed_plan"}),
+        ev("lap", time=20.0, lap_time_s=10.0, seq=40),
+        ev("throttle", "operator", data={"throttle": 0.6}),  # not in force on the speed plan
+        ev("lap", time=30.0, lap_time_s=10.0, seq=60),
+        ev("pilot_options", "operator", data={"teacher_throttle": "constant"}),
+        ev("lap", time=40.0, lap_time_s=10.0, seq=80),
+        ev("mode", "operator", data={"mode": "user"}),
+        ev("lap", time=50.0, lap_time_s=10.0, seq=100),
+    ]
+    initial = LapSettings(mode="pilot_steering", throttle=0.3, teacher_speed_m_s=1.2)
+    laps = derive_laps(events, initial=initial).laps
+    assert [(r.mode, r.throttle, r.teacher_speed_m_s) for r in laps] == [
+        ("pilot_steering", 0.3, None),
+        ("teacher", None, 1.2),
+        ("teacher", None, 1.2),
+        ("teacher", 0.6, None),
+        ("user", None, None),
+    ]
