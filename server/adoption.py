@@ -91,7 +91,7 @@ def session_row(path: Path) -> SessionRow:
             n = len(reader)
             first = float(reader.header(0)["capture_time"]) if n else None
             last = float(reader.header(-1)["capture_time"]) if n else None
-            if last is not None and reader.header(0).get("segment") != reader.header(-1).get("segment"):
+            if last is not None and n >= 2:
                 first = last - recorded_span(reader)  # as the recorder keeps it: the boots' spans summed
             damaged = reader.damaged_bytes + reader.torn_bytes
     except (rec.RecordingError, OSError, KeyError, TypeError, ValueError) as exc:
@@ -146,6 +146,10 @@ def unregistered(db: Database, sessions_dir: Path) -> tuple[list[Path], list[Ado
             problems.append(AdoptProblem(p.name, "a symbolic link: move the session folder here instead"))
             continue
         if not p.is_dir():
+            continue
+        links = sorted(f.name for f in p.iterdir() if f.is_symlink())
+        if links:  # the same inside: a linked events.dlrec would take marks outside the data folder
+            problems.append(AdoptProblem(p.name, f"holds symbolic links ({', '.join(links)}): copy the files in"))
             continue
         row = known.get(p.name)
         if row is not None:

@@ -258,7 +258,12 @@ class Recorder:
             self.db.set_status(row.id, RECORDING)  # an interrupted session goes on now its car is back
         log.info("car %s: resumed session %s at frame %d", car_id, row.id, writer.count)
         return ActiveRecording(
-            row.id, car_id, writer, first_capture=row.first_capture_time, last_capture=row.last_capture_time
+            row.id,
+            car_id,
+            writer,
+            first_capture=row.first_capture_time,
+            last_capture=row.last_capture_time,
+            segment=writer.last_segment,  # a new boot after the resume restarts the span, as in one run
         )
 
     def append(

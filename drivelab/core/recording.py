@@ -784,6 +784,7 @@ class SessionWriter:
         self._ebuf: list[bytes] = []
         self._events = 0
         self._last_seq: dict[str, int] = {}
+        self.last_segment: str | None = None  # the segment (car boot) of the last frame
         self._last_eseq: dict[str, int] = {}
         self._buf_lock = threading.Lock()
         self._io_lock = threading.Lock()
@@ -820,6 +821,7 @@ class SessionWriter:
         files = _data_files(p)
         count = 0
         last_seq: dict[str, int] = {}
+        last_segment: str | None = None
         for k, fp in enumerate(files):
             with open(fp, "rb") as f:
                 size = os.fstat(f.fileno()).st_size
@@ -829,6 +831,7 @@ class SessionWriter:
                     key = _frame_key(f.read(hl))
                     if key is not None:  # else CRC-valid but not a frame: record() reports it
                         last_seq[key[0]] = key[1]
+                        last_segment = key[0]
             count += len(scan.offsets)
             if k == len(files) - 1 and size > scan.end:
                 os.truncate(fp, scan.end)
@@ -843,6 +846,7 @@ class SessionWriter:
             _atomic_write_json(p / META_FILE, meta.to_json())
         writer = cls(p, meta, file_no, count, file_bytes=file_bytes)
         writer._last_seq = last_seq
+        writer.last_segment = last_segment
         writer._events = len(events)
         for ev in events:
             if ev.segment is not None and ev.eseq is not None:
@@ -905,6 +909,7 @@ class SessionWriter:
             index = self._count
             self._count += 1
             self._last_seq[segment] = header.seq
+            self.last_segment = segment
         return index
 
     def append_event(self, event: Event, *, wall_time: float, segment: str | None = None) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 
 import httpx
 import pytest
@@ -133,3 +134,35 @@ def test_restore_into_a_taken_id_is_409_and_a_bug_is_500_in_the_one_error_shape(
     monkeypatch.setattr(live_server.app.state.recorder, "restore_session", broken)
     r = httpx.post(f"{base}/api/sessions/{sid}/restore", headers=h)
     assert r.status_code == 500 and r.json() == {"detail": "internal server error (OSError)"}, r.text
+
+
+def test_duration_after_a_resume_by_a_restarted_car_whose_clock_kept_counting(
+    server_factory: Callable[..., LiveServer],
+) -> None:
+    """The car's clock is time.monotonic(): a restarted agent's keeps counting up. An interrupted session
+    resumed by the new boot used to span the gap (500 s for 1.4 s of frames)."""
+    server = server_factory(session_interrupt_after_s=0.5)
+    h = server.headers
+
+    async def run() -> str:
+        async with httpx.AsyncClient(base_url=server.base_url, headers=h) as client:
+            async with WireCar(server.car_url("car-rs"), "car-rs", boot_id="b1") as car:
+                sid = str(
+                    (await client.post("/api/sessions", json={"car_id": "car-rs"})).json()["session_id"]
+                )
+                for seq in range(1, 21):  # 1000.05 .. 1001.0
+                    await car.send_frame(seq, JPEG, capture_time=1000.0 + seq * 0.05)
+                await car.wait_acked(20)
+            async with asyncio.timeout(15):
+                while (await client.get(f"/api/sessions/{sid}")).json()["status"] != "interrupted":
+                    await asyncio.sleep(0.1)
+            async with WireCar(server.car_url("car-rs"), "car-rs", boot_id="b2") as car:
+                for seq in range(1, 11):  # 1500.05 .. 1500.5: the same clock, 500 s later
+                    await car.send_frame(seq, JPEG, capture_time=1500.0 + seq * 0.05)
+                await car.wait_acked(10)
+                assert (await client.post(f"/api/sessions/{sid}/stop")).status_code == 200
+        return sid
+
+    sid = asyncio.run(run())
+    session = httpx.get(f"{server.base_url}/api/sessions/{sid}", headers=h).json()
+    assert session["frame_count"] == 30 and abs(session["duration_s"] - (0.95 + 0.45)) < 1e-6, session

@@ -103,3 +103,24 @@ def test_a_hostile_session_json_is_reported_and_the_others_adopted(
     assert [r.id for r in report.adopted] == ["s-good"]
     assert [p.folder for p in report.problems] == ["s-bad"]
     db.close()
+
+
+def test_a_folder_holding_a_symlink_is_reported_and_a_clock_step_back_is_not_a_negative_duration(
+    tmp_path: Path,
+) -> None:
+    from server.adoption import unregistered
+    from server.db import Database
+
+    sessions = tmp_path / "sessions"
+    _write(sessions / "s-evlink", [("b1", 1.0), ("b1", 1.05)])
+    outside = tmp_path / "outside.dlrec"
+    (sessions / "s-evlink" / rec.EVENTS_FILE).rename(outside)
+    (sessions / "s-evlink" / rec.EVENTS_FILE).symlink_to(outside)
+    db = Database(f"sqlite:///{tmp_path / 'db.sqlite3'}")
+    folders, problems = unregistered(db, sessions)
+    assert folders == [] and "symbolic links (events.dlrec)" in problems[0].detail
+    db.close()
+    # one boot whose clock stepped back (101..110, then 51..55): 9 s + 4 s, as the recorder counts it
+    path = tmp_path / "s-step"
+    _write(path, [("b1", 101.0 + i) for i in range(10)] + [("b1", 51.0 + i) for i in range(5)])
+    assert session_row(path).duration_s == pytest.approx(13.0)
