@@ -161,7 +161,9 @@ class InfractionRecord(BaseModel):
     source: EventSource
     time: float | None
     seq: int | None
-    lap: int  # the lap of this table it happened in (the lap being driven)
+    # the lap of this table it happened in (the lap being driven); None: in none of its laps (before the
+    # first start line, or in a lap a car reboot cut short)
+    lap: int | None
     position: tuple[float, float] | None
     detail: str
 
@@ -261,6 +263,7 @@ def derive_laps(
     reset = False
     last: tuple[float | None, int | None] | None = None  # (time, seq) of the previous crossing
     last_segment: str | None = None  # the car boot of the previous crossing (None: not known)
+    dropped: set[int] = set()  # infractions in no lap: before the start line, or of a lap a reboot cut
     reset_segment: str | None = None  # the boot of the last reset
     for i, e in enumerate(events):
         settings = settings.after(e)
@@ -273,6 +276,7 @@ def derive_laps(
                 # The car rebooted (a new segment: its clock and seqs start again): no lap pairs crossings of
                 # two boots. What the old boot had of its unfinished lap is dropped with it.
                 last = None
+                dropped.update(j for j, _ in pending if event_segment(events[j]) not in (seg, None))
                 pending = [(j, t) for j, t in pending if event_segment(events[j]) in (seg, None)]
                 reset = reset_segment in (seg, None) and reset
             last_segment = seg if seg is not None else last_segment
@@ -280,6 +284,7 @@ def derive_laps(
             if lap_time is None and last is not None and last[0] is not None and e.time is not None:
                 lap_time = e.time - last[0]
             if lap_time is None and last is None:  # the start line: the clock starts here
+                dropped.update(j for j, _ in pending)
                 last, pending, reset = (e.time, e.seq), [], False
                 continue
             start_time = last[0] if last is not None else None
@@ -317,7 +322,7 @@ def derive_laps(
                 laps[k].rejected = e.detail or "rejected by the operator"
             elif e.time is not None and (halves := _split(laps[k], e.time)) is not None:
                 laps[k : k + 1] = list(halves)
-    return _table(src, crossings, laps, events, limit)
+    return _table(src, crossings, laps, events, limit, dropped)
 
 
 def lap_identity(lap: LapRecord, segment: str | None) -> dict[str, Scalar]:
@@ -363,6 +368,7 @@ def _table(
     laps: list[_Lap],
     events: Sequence[Event],
     limit: int | None,
+    dropped: set[int],
 ) -> LapTable:
     rows: list[_Row] = []
     lap_of: dict[int, int] = {}
@@ -385,7 +391,7 @@ def _table(
             source=events[i].source,
             time=events[i].time,
             seq=events[i].seq,
-            lap=lap_of.get(i, current),
+            lap=lap_of.get(i, None if i in dropped else current),
             position=events[i].position,
             detail=events[i].detail,
         )

@@ -170,6 +170,7 @@ def test_no_lap_pairs_crossings_of_two_car_boots() -> None:
         (12.0, 0, 500),
         (13.0, 1, 90),
     ]
+    assert [i.lap for i in table.infractions] == [None, 2]  # the old boot's cut lap is in no lap
     # The simulator tells its own lap time: the first lap of the new boot is a lap (from its standing start),
     # starting lap_time_s before it, not at the old boot's last crossing.
     sims = [
