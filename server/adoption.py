@@ -149,7 +149,9 @@ def unregistered(db: Database, sessions_dir: Path) -> tuple[list[Path], list[Ado
             continue
         links = sorted(f.name for f in p.iterdir() if f.is_symlink())
         if links:  # the same inside: a linked events.dlrec would take marks outside the data folder
-            problems.append(AdoptProblem(p.name, f"holds symbolic links ({', '.join(links)}): copy the files in"))
+            problems.append(
+                AdoptProblem(p.name, f"holds symbolic links ({', '.join(links)}): copy the files in")
+            )
             continue
         row = known.get(p.name)
         if row is not None:

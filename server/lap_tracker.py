@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 # the table is derived on the event loop, ~25 us per event.
 MAX_STREAM_EVENTS = 5_000
 LIVE_LAPS_LISTED = 200  # laps a live table lists by default (its statistics cover every lap of the stream)
-FRAME_RING = 2_400  # recent frames kept per car for the lap records' battery (2 min at 20 Hz)
+FRAME_RING = 2_400  # recent frames kept per car boot for the lap records' battery (2 min at 20 Hz)
+BOOTS_KEPT = 2
 
 LapListener = Callable[[str, LapRecord], None]  # (car_id, the lap just completed)
 
@@ -62,27 +63,43 @@ class _Stream:
     initial: LapSettings
     events: list[Event] = field(default_factory=list)
     appended: int = 0  # events ever appended: with the source and limit, the key of the cached table
-    cache: dict[tuple[int, EventSource | None, int | None], LapTable] = field(default_factory=dict)
+    cache: dict[tuple[int, int, EventSource | None, int | None], LapTable] = field(default_factory=dict)
+
+
+@dataclass
+class _Ring:
+    seqs: list[int] = field(default_factory=list)
+    facts: list[FrameFacts] = field(default_factory=list)
 
 
 @dataclass
 class _Frames:
-    seqs: list[int] = field(default_factory=list)
-    facts: list[FrameFacts] = field(default_factory=list)
+    """A car's recent frames per boot (the newest FRAME_RING of each of its last BOOTS_KEPT boots)."""
 
-    def add(self, h: wire.FrameHeader) -> None:
-        if self.seqs and h.seq <= self.seqs[-1]:  # a new boot counts from 1 again
-            self.seqs.clear()
-            self.facts.clear()
-        self.seqs.append(h.seq)
+    boots: dict[str, _Ring] = field(default_factory=dict)
+    latest: str | None = None
+    added: int = 0  # frames ever added: part of the cached table's key (a lap's battery comes from one)
+
+    def add(self, boot: str, h: wire.FrameHeader) -> None:
+        ring = self.boots.get(boot)
+        if ring is None or (ring.seqs and h.seq <= ring.seqs[-1]):
+            ring = self.boots[boot] = _Ring()
+            while len(self.boots) > BOOTS_KEPT:
+                del self.boots[next(iter(self.boots))]
+        self.latest = boot
+        self.added += 1
+        ring.seqs.append(h.seq)
         pose = (h.pose[0], h.pose[1]) if h.pose is not None else None
-        self.facts.append(FrameFacts(h.seq, h.capture_time, h.battery_v, pose))
-        if len(self.seqs) > 2 * FRAME_RING:
-            del self.seqs[:-FRAME_RING], self.facts[:-FRAME_RING]
+        ring.facts.append(FrameFacts(h.seq, h.capture_time, h.battery_v, pose))
+        if len(ring.seqs) > 2 * FRAME_RING:
+            del ring.seqs[:-FRAME_RING], ring.facts[:-FRAME_RING]
 
-    def at_seq(self, _segment: str | None, seq: int) -> FrameFacts | None:
-        k = bisect.bisect_right(self.seqs, seq) - 1
-        return self.facts[k] if k >= 0 else None
+    def at_seq(self, segment: str | None, seq: int) -> FrameFacts | None:
+        ring = self.boots.get(segment if segment is not None else (self.latest or ""))
+        if ring is None:
+            return None
+        k = bisect.bisect_right(ring.seqs, seq) - 1
+        return ring.facts[k] if k >= 0 else None
 
 
 class LapTracker:
@@ -109,10 +126,10 @@ class LapTracker:
         `limit` laps. Derived once per new event (and source and limit): dashboards asking after every lap
         share it."""
         stream = self._stream(car_id)
-        key = (stream.appended, source, limit)
+        frames = self._frames.get(car_id)
+        key = (stream.appended, frames.added if frames is not None else 0, source, limit)
         table = stream.cache.get(key)
         if table is None:
-            frames = self._frames.get(car_id)
             table = derive_laps(
                 stream.events,
                 initial=stream.initial,
@@ -120,7 +137,7 @@ class LapTracker:
                 source=source,
                 limit=limit,
             )
-            stream.cache = {k: v for k, v in stream.cache.items() if k[0] == stream.appended}
+            stream.cache = {k: v for k, v in stream.cache.items() if k[:2] == key[:2]}
             stream.cache[key] = table
         return table
 
@@ -168,7 +185,8 @@ class LapTracker:
         frames = self._frames.get(car_id)
         if frames is None:
             frames = self._frames[car_id] = _Frames()
-        frames.add(header)
+        link = self.hub.cars.get(car_id)
+        frames.add(link.boot_id if link is not None else "", header)
 
     def _on_event(self, car_id: str, event: Event) -> None:
         if event.kind not in LAP_EVENT_KINDS:
