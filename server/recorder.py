@@ -126,6 +126,7 @@ class Recorder:
         self._progress_at = time.monotonic()
         self._started = time.monotonic()
         self._car_locks: dict[str, asyncio.Lock] = {}
+        self._mark_locks: dict[str, asyncio.Lock] = {}  # session id -> lock (see marks_lock)
         self._trash_lock = threading.Lock()
 
     # ---- lifecycle ----------------------------------------------------------------------------------
@@ -294,6 +295,11 @@ class Recorder:
         stored = active.writer.append_event(event, wall_time=time.time(), segment=segment)
         self._dirty.add(active.car_id)
         return stored
+
+    def marks_lock(self, session_id: str) -> asyncio.Lock:
+        """Held from reading a session's deleted frames to storing the marks decided from them (an erase
+        marks only frames not deleted yet): two such requests at once would both claim the same frames."""
+        return self._mark_locks.setdefault(session_id, asyncio.Lock())
 
     async def add_events(self, row: SessionRow, events: Sequence[Event]) -> None:
         """Store server-made events (marks, notes) in a session durably before returning, recording or not."""

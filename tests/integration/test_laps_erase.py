@@ -149,3 +149,35 @@ def test_erase_last_seconds_marks_exactly_the_window_and_restores(live_server: L
                 assert r.status_code == 422, (marks, r.text)
 
     asyncio.run(run())
+
+
+def test_concurrent_erases_claim_each_frame_once(live_server: LiveServer) -> None:
+    """Two erases at once used to read the same deleted set and both claim the frames they share, so
+    undoing one restored frames the other had erased."""
+    car_id = "erase-race"
+
+    async def run() -> None:
+        async with (
+            WireCar(live_server.car_url(car_id), car_id) as car,
+            httpx.AsyncClient(base_url=live_server.base_url, headers=live_server.headers) as client,
+        ):
+            sid = _ok(await client.post("/api/sessions", json={"car_id": car_id}), 201)["session_id"]
+            await car.wait_command("record")
+            for i, t in enumerate(TIMES):
+                await car.send_frame(i + 1, JPEG, capture_time=t)
+            await car.wait_acked(len(TIMES))
+            _ok(await client.post(f"/api/sessions/{sid}/stop"))
+            for _ in range(4):
+                a, b = await asyncio.gather(
+                    client.post(f"/api/sessions/{sid}/erase", json={"before_time": 20.0, "seconds": 3}),
+                    client.post(f"/api/sessions/{sid}/erase", json={"before_time": 19.0, "seconds": 3}),
+                )
+                ea, eb = _ok(a), _ok(b)
+                mine = [{i for s, e in x["ranges"] for i in range(s, e)} for x in (ea, eb)]
+                assert not mine[0] & mine[1] and ea["frames"] + eb["frames"] == len(mine[0] | mine[1])
+                assert await _deleted(client, sid) == mine[0] | mine[1]
+                _ok(await client.post(f"/api/sessions/{sid}/frames/restore", json={"ranges": ea["ranges"]}))
+                assert await _deleted(client, sid) == mine[1]  # the other erase's frames stay deleted
+                _ok(await client.post(f"/api/sessions/{sid}/frames/restore", json={"ranges": [[0, 120]]}))
+
+    asyncio.run(run())

@@ -352,9 +352,10 @@ async def _erase(
             marks = rec.mark_events(EventKind.DELETE, indexes, len(r), detail=detail) if indexes else []
             return marks, indexes, len(window) - len(indexes), seg, end
 
-    marks, indexes, already, seg, end = await asyncio.to_thread(plan)
-    if marks:
-        await recorder.add_events(row, marks)
+    async with recorder.marks_lock(row.id):  # no other mark between reading the deleted set and this one
+        marks, indexes, already, seg, end = await asyncio.to_thread(plan)
+        if marks:
+            await recorder.add_events(row, marks)
 
     def counts() -> tuple[int, int]:
         with readers.use(row.path) as r:

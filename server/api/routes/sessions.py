@@ -260,9 +260,10 @@ async def _marks(
             detail = f"capture times {times}" if times else ""
             return rec.mark_events(kind, body.indexes, len(r), ranges=ranges, detail=detail[:1000])
 
-    marks = await asyncio.to_thread(events)
-    if marks:
-        await recorder.add_events(row, marks)
+    async with recorder.marks_lock(row.id):  # in order with erases, which read the deleted set first
+        marks = await asyncio.to_thread(events)
+        if marks:
+            await recorder.add_events(row, marks)
 
     def deleted() -> list[int]:
         with _reader(db, readers, session_id) as r:
