@@ -240,12 +240,20 @@ class CarHub:
         cap = self._max_throttle.get(hello.car_id)
         if cap is not None and hello.state.max_throttle > cap:
             # A restarted car starts at its own cap: the operator's lower one holds until changed.
-            self.post_command(
+            _, fut = self.post_command(
                 hello.car_id,
                 wire.SetMaxThrottle(max_throttle=cap),
                 source=EventSource.SERVER,
                 detail="the operator's max throttle, re-applied after the car reconnected",
             )
+
+            def refused(f: asyncio.Future[wire.Ack], car_id: str = hello.car_id) -> None:
+                if not f.cancelled() and not f.result().ok:
+                    self.car_log(car_id).warning(
+                        "car %s refused the operator's max throttle %.2f: %s", car_id, cap, f.result().error
+                    )
+
+            fut.add_done_callback(refused)
         link.log.info("car %s connected (backend %s, boot %s)", hello.car_id, hello.backend, hello.boot_id)
         self.broadcast_cars()
         return link

@@ -200,7 +200,10 @@ class LapTracker:
         stream.events.append(event)
         stream.appended += 1
         if len(stream.events) > MAX_STREAM_EVENTS:
-            del stream.events[: len(stream.events) - MAX_STREAM_EVENTS]
+            cut = len(stream.events) - MAX_STREAM_EVENTS
+            for old in stream.events[:cut]:  # the settings they changed stay in force for the laps kept
+                stream.initial = stream.initial.after(old)
+            del stream.events[:cut]
         if event.kind != EventKind.LAP or not self._listeners:
             return
         table = self.table(car_id)

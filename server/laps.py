@@ -357,6 +357,8 @@ def _reason(lap: _Lap) -> str | None:
         return "the car was reset during the lap"
     if lap.lap_time_s is None:
         return "lap time unknown"
+    if lap.lap_time_s <= 0:
+        return "lap time not positive (two crossings at one instant, or the car's clock stepped back)"
     if lap.infractions:
         return f"{len(lap.infractions)} infraction(s)"
     return None
@@ -373,7 +375,7 @@ def _table(
     rows: list[_Row] = []
     lap_of: dict[int, int] = {}
     for n, lap in enumerate(laps, start=1):
-        valid = lap.rejected is None and not lap.reset and lap.lap_time_s is not None
+        valid = lap.rejected is None and not lap.reset and lap.lap_time_s is not None and lap.lap_time_s > 0
         rows.append(_Row(n, valid, valid and not lap.infractions, lap.lap_time_s))
         for i, _ in lap.infractions:
             lap_of[i] = n

@@ -239,12 +239,18 @@ class SessionMeta:
             value = getattr(self, field_name)
             if value is not None:
                 check_text(value, field_name, MAX_ID_CHARS, one_line=True)
-        for field_name in ("created_at", "throttle", "artificial_delay_ms", "teacher_speed_m_s"):
+        limits = {
+            "created_at": (0.0, 1e11),
+            "throttle": (-1.0, 1.0),
+            "artificial_delay_ms": (0.0, 600_000.0),
+            "teacher_speed_m_s": (0.0, 100.0),
+        }
+        for field_name, (low, high) in limits.items():
             value = getattr(self, field_name)
-            if value is not None and not (
-                isinstance(value, float | int) and not isinstance(value, bool) and math.isfinite(value)
-            ):
-                raise ValueError(f"{field_name} must be a finite number or null, got {value!r}")
+            if value is None and field_name != "created_at":
+                continue
+            if not (isinstance(value, float | int) and not isinstance(value, bool) and low <= value <= high):
+                raise ValueError(f"{field_name} must be a number in [{low:g}, {high:g}], got {value!r}")
         if not isinstance(self.provenance, dict):
             raise ValueError(f"provenance must be an object, got {type(self.provenance).__name__}")
 
@@ -255,7 +261,7 @@ class SessionMeta:
     def from_json(cls, data: dict[str, Any]) -> SessionMeta:
         """Parse session.json content; raises RecordingError on missing or ill-typed fields."""
         version = data.get("format_version", 1)
-        if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+        if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
             raise RecordingError(
                 f"session format {version!r}: this drivelab reads formats 1 to {FORMAT_VERSION} "
                 "(a newer drivelab wrote it?)"
@@ -285,7 +291,7 @@ class SessionMeta:
                 notes=notes,
                 tags=tuple(tags),
                 speed_label=speed_label,
-                provenance=dict(provenance),
+                provenance=provenance if isinstance(provenance, dict) else _not_an_object(provenance),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"invalid session.json: {exc}") from exc
@@ -308,6 +314,10 @@ class SessionLabels:
         if self.name is not None:
             check_text(self.name, "name", MAX_NAME_CHARS, one_line=True)
         check_text(self.notes, "notes", MAX_NOTES_CHARS)
+
+
+def _not_an_object(value: Any) -> dict[str, Any]:
+    raise TypeError(f"provenance must be an object, got {type(value).__name__}")
 
 
 def _opt_float(v: Any) -> float | None:

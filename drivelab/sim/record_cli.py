@@ -172,7 +172,7 @@ def _record(
         sid = args.session_id
         trash = Path(args.data_dir) / "trash"  # the server's trash: a deleted session keeps its id
         for taken in (sessions_dir / sid, sessions_dir / f"{STAGING_PREFIX}{sid}", trash / sid):
-            if taken.exists():
+            if os.path.lexists(taken):  # a dangling symlink takes the name too
                 return _fail(
                     progress_file, ValueError(f"{taken} already exists: choose another session id"), 2
                 )

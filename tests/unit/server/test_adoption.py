@@ -72,6 +72,12 @@ def test_symlinks_and_folders_of_a_taken_id_are_reported_not_adopted(tmp_path: P
         ("throttle", "0.3"),
         ("created_at", True),
         ("car_id", 7),
+        ("created_at", None),
+        ("throttle", 12345),
+        ("artificial_delay_ms", -5),
+        ("teacher_speed_m_s", 1e308),
+        ("format_version", True),
+        ("provenance", [["a", 1]]),
         ("deep", "NESTED"),
     ],
 )

@@ -53,3 +53,18 @@ def test_battery_comes_from_the_crossings_boot_and_frame_and_the_cache_follows_n
     table = tracker.table("c")
     assert [lap.battery_v for lap in table.laps] == [8.0, 7.0, 6.0]  # boot A's laps keep boot A's frames
     assert all(lap.lap_time_s == 10.0 for lap in table.laps)
+
+
+def test_settings_changed_by_events_the_live_stream_dropped_stay_in_force(monkeypatch: Any) -> None:
+    from drivelab.core.events import Event as E
+    from server import lap_tracker
+
+    monkeypatch.setattr(lap_tracker, "MAX_STREAM_EVENTS", 5)
+    hub = _Hub()
+    tracker = LapTracker(cast(CarHub, hub))
+    hub.on_event("c", E(kind=EventKind.MODE, source=EventSource.OPERATOR, data={"mode": "pilot_steering"}))
+    hub.on_event("c", E(kind=EventKind.THROTTLE, source=EventSource.OPERATOR, data={"throttle": 0.45}))
+    for k in range(8):  # the mode and throttle events fall out of the stream
+        hub.on_event("c", _lap(k + 1, 10.0 * (k + 1), k + 1))
+    laps = tracker.table("c").laps
+    assert laps and all((lap.mode, lap.throttle) == ("pilot_steering", 0.45) for lap in laps)

@@ -238,3 +238,21 @@ def test_a_lap_shows_the_throttle_and_teacher_speed_in_force_after_mid_session_c
         ("teacher", 0.6, None),
         ("user", None, None),
     ]
+
+
+def test_a_lap_of_no_or_negative_time_is_invalid() -> None:
+    crossings = [
+        ev("lap", "detector", time=10.0, seq=10),
+        ev("lap", "detector", time=20.0, seq=30),
+        ev("lap", "detector", time=20.0, seq=31),  # two crossings at one instant
+        ev("lap", "detector", time=5.0, seq=40),  # the clock stepped back within the boot
+        ev("lap", "detector", time=15.0, seq=60),
+    ]
+    table = derive_laps(crossings)
+    assert [(r.lap_time_s, r.valid) for r in table.laps] == [
+        (10.0, True),
+        (0.0, False),
+        (-15.0, False),
+        (10.0, True),
+    ]
+    assert table.stats.best_s == pytest.approx(10.0) and "not positive" in (table.laps[1].reason or "")

@@ -130,13 +130,18 @@ def test_the_server_and_the_recorder_agree_on_the_unfinished_folder_prefix() -> 
     assert written == skipped == ".rec-"
 
 
-@pytest.mark.parametrize("where", ["sessions/taken", "sessions/.rec-taken", "trash/taken"])
+@pytest.mark.parametrize("where", ["sessions/taken", "sessions/.rec-taken", "trash/taken", "dangling"])
 def test_a_taken_session_id_is_a_bad_flag(
     where: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A deleted session keeps its id in the server's trash: a new recording under it would be hidden from
     adoption and block the old one's restore."""
-    (tmp_path / where).mkdir(parents=True)
+    if where == "dangling":
+        where = "sessions/taken"
+        (tmp_path / "sessions").mkdir()
+        (tmp_path / where).symlink_to(tmp_path / "nowhere")  # exists() says no: the name is still taken
+    else:
+        (tmp_path / where).mkdir(parents=True)
     argv = ["sim", "record", "--data-dir", str(tmp_path), "--laps", "1", "--session-id", "taken"]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
