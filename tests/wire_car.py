@@ -21,6 +21,7 @@ from websockets.exceptions import ConnectionClosed
 
 from drivelab.core import wire
 from drivelab.core.events import Event, EventKind, EventSource
+from tests.car_states import car_state
 
 
 @dataclass
@@ -44,19 +45,7 @@ class WireCar:
     # from TCP once a few messages wait); the waits below then never return.
     reads: bool = True
     track: str | None = None  # what the hello says the car drives
-    state: wire.CarState = field(
-        default_factory=lambda: wire.CarState(
-            mode="user",
-            armed=True,
-            estopped=False,
-            throttle=0.3,
-            steering_trim=0.0,
-            artificial_delay_ms=0.0,
-            recording=False,
-            model_id=None,
-            link_ok=True,
-        )
-    )
+    state: wire.CarState = field(default_factory=car_state)
     acked_seq: int | None = None
     acked_eseq: int | None = None  # the highest eseq an event_ack of this boot has covered
     last_eseq: int = 0  # the eseq of the last event this boot numbered (the car agent starts at 1)

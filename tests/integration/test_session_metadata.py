@@ -12,6 +12,7 @@ import pytest
 
 from drivelab.core import recording as rec
 from drivelab.core import wire
+from tests.car_states import car_state
 from tests.integration.conftest import LiveServer
 from tests.wire_car import WireCar
 
@@ -19,19 +20,7 @@ JPEG = b"\xff\xd8" + bytes(300) + b"\xff\xd9"
 
 
 def _teacher_state() -> wire.CarState:
-    return wire.CarState(
-        mode="teacher",
-        armed=True,
-        estopped=False,
-        throttle=0.3,
-        steering_trim=0.0,
-        artificial_delay_ms=50.0,
-        recording=False,
-        model_id=None,
-        link_ok=True,
-        teacher_speed_m_s=0.8,
-        pipelined=True,
-    )
+    return car_state(mode="teacher", artificial_delay_ms=50.0, teacher_speed_m_s=0.8, pipelined=True)
 
 
 def test_a_session_carries_its_settings_and_the_operators_metadata(live_server: LiveServer) -> None:

@@ -12,19 +12,10 @@ import pytest
 from car_agent.link import Link, LinkConfig, LinkError, car_ws_url
 from car_agent.spool import Spool
 from drivelab.core import wire
+from tests.car_states import car_state
 from tests.unit.car.carside import WireServer
 
-STATE = wire.CarState(
-    mode="user",
-    armed=False,
-    estopped=False,
-    throttle=0.0,
-    steering_trim=0.0,
-    artificial_delay_ms=0.0,
-    recording=False,
-    model_id=None,
-    link_ok=False,
-)
+STATE = car_state(armed=False, throttle=0.0, link_ok=False)
 JPEG = bytes(cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1])
 
 

@@ -10,24 +10,13 @@ import numpy as np
 import pytest
 
 from drivelab.core import wire
+from tests.car_states import car_state
 
 JPEG = bytes(cv2.imencode(".jpg", np.full((12, 16, 3), 90, np.uint8))[1])
 
 
 def state(**kw: object) -> wire.CarState:
-    base: dict[str, object] = dict(
-        mode="teacher",
-        armed=True,
-        estopped=False,
-        throttle=0.3,
-        steering_trim=0.0,
-        artificial_delay_ms=0.0,
-        recording=False,
-        model_id=None,
-        link_ok=True,
-    )
-    base.update(kw)
-    return wire.CarState.model_validate(base)
+    return car_state(mode="teacher", **kw)
 
 
 def header(**kw: object) -> wire.FrameHeader:

@@ -16,6 +16,7 @@ from server import cli
 from server.db import Database
 from server.hub import CarHub
 from server.recorder import ActiveRecording, Recorder
+from tests.car_states import car_state
 
 
 def test_cli_registers_server_and_up_with_overrides(tmp_path: Path) -> None:
@@ -35,10 +36,7 @@ def test_cli_registers_server_and_up_with_overrides(tmp_path: Path) -> None:
 
 
 def _hello(car_id: str, boot: str) -> wire.Hello:
-    state = wire.CarState(
-        mode="user", armed=True, estopped=False, throttle=0.2, steering_trim=0.0, artificial_delay_ms=0.0,
-        recording=False, model_id=None, link_ok=True,
-    )  # fmt: skip
+    state = car_state(throttle=0.2)
     return wire.Hello(
         protocol_version=wire.PROTOCOL_VERSION, car_id=car_id, boot_id=boot, backend="t", clock_offset_s=5.0,
         state=state,

@@ -11,6 +11,7 @@ from drivelab.core import wire
 from drivelab.core.events import Event, EventKind, EventSource
 from server.hub import CarHub, CarLink, CommandResult
 from server.tuner import LapTimeTuner
+from tests.car_states import car_state
 
 LAP_M = 17.0
 
@@ -54,22 +55,15 @@ class FakeHub:
 
 
 def driving(**kw: Any) -> wire.CarState:
+    """The teacher steering at a constant throttle 0.35 (teacher speed 1.2 m/s when on its plan)."""
     base: dict[str, Any] = dict(
         mode="teacher",
-        armed=True,
-        estopped=False,
         throttle=0.35,
-        steering_trim=0.0,
-        artificial_delay_ms=0.0,
-        recording=False,
-        model_id=None,
-        link_ok=True,
         teacher_speed_m_s=1.2,
-        max_throttle=1.0,
         teacher_throttle="constant",
         throttle_source="constant",
     )
-    return wire.CarState(**{**base, **kw})
+    return car_state(**{**base, **kw})
 
 
 class Car:
