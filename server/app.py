@@ -24,6 +24,7 @@ from server.frame_times import FrameTimes
 from server.hub import CarHub
 from server.jobs import JobManager
 from server.lap_tracker import LapTracker
+from server.laps import TableCache
 from server.recorder import Recorder
 from server.request_limits import RefuseBeforeReading
 from server.sessions_store import SessionReaders
@@ -126,6 +127,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         app.state.hub = hub
         app.state.laps = LapTracker(hub)  # follows the cars through the hub's listeners
         app.state.frame_times = FrameTimes()
+        app.state.session_laps = TableCache()  # sessions' lap tables derived lately
         app.state.tuner = tuner = LapTimeTuner(hub)  # target lap times, through the hub's listeners
         app.state.readers = readers
         app.state.jobs = job_manager

@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable, Sequence
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, replace
 from typing import NamedTuple, Protocol
 
@@ -483,3 +485,24 @@ def lap_stats(laps: Sequence[_StatsRow], infractions: int = 0) -> LapStats:
         best_consecutive_s=best_run[0] if best_run else None,
         best_consecutive_laps=best_run[1] if best_run else [],
     )
+
+
+class TableCache:
+    """The lap tables derived lately (a session's is replayed from all its events, and dashboards ask again
+    after each lap), by a key that changes with what they are derived from; the oldest go first."""
+
+    def __init__(self, size: int = 32) -> None:
+        self.size = size
+        self._tables: OrderedDict[Hashable, LapTable] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: Hashable, derive: Callable[[], LapTable]) -> LapTable:
+        with self._lock:
+            table = self._tables.get(key)
+        if table is None:
+            table = derive()
+            with self._lock:
+                self._tables[key] = table
+                while len(self._tables) > self.size:
+                    self._tables.popitem(last=False)
+        return table

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
@@ -33,7 +32,7 @@ from server.lap_models import (
     SessionErase,
 )
 from server.lap_tracker import LIVE_LAPS_LISTED, LapTracker, Placement
-from server.laps import LapSettings, LapTable, derive_laps, event_segment, lap_identity
+from server.laps import LapSettings, LapTable, TableCache, derive_laps, event_segment, lap_identity
 from server.mark_counts import deleted_count
 from server.models import ERROR_RESPONSES
 from server.recorder import Recorder
@@ -89,30 +88,19 @@ def _session_table(
     row: SessionRow,
     readers: SessionReaders,
     frame_times: FrameTimes,
+    tables: TableCache,
     source: EventSource | None,
     limit: int,
 ) -> LapTable:
-    """The session's lap table from its durable events and frames (blocking: run in a thread)."""
+    """The session's lap table from its durable events and frames (blocking: run in a thread); derived once
+    per (events, frames, source, limit) of the session."""
     with readers.use(row.path) as r, frame_times.use(r) as frames:
-        key = (row.path, r.event_count, len(r), source, limit)
-        with _SESSION_TABLES_LOCK:
-            table = _SESSION_TABLES.get(key)
-        if table is None:
-            events = r.events()
-            table = derive_laps(
-                events, initial=_meta_settings(r.meta), frames=frames.at_seq, source=source, limit=limit
-            )
-            with _SESSION_TABLES_LOCK:
-                _SESSION_TABLES[key] = table
-                while len(_SESSION_TABLES) > 32:
-                    _SESSION_TABLES.pop(next(iter(_SESSION_TABLES)))
-        return table
-
-
-# Session tables derived lately, by (path, events, frames, source, limit): a table is replayed from every
-# event of the session, and dashboards ask again after each lap.
-_SESSION_TABLES: dict[tuple[str, int, int, EventSource | None, int], LapTable] = {}
-_SESSION_TABLES_LOCK = threading.Lock()
+        return tables.get(
+            (row.path, r.event_count, len(r), source, limit),
+            lambda: derive_laps(
+                r.events(), initial=_meta_settings(r.meta), frames=frames.at_seq, source=source, limit=limit
+            ),
+        )
 
 
 @router.get("/api/sessions/{session_id}/laps", response_model=LapTable)
@@ -128,8 +116,9 @@ async def session_laps(
     validity and settings, the session's infractions, and mean ± sd, best and best 3 consecutive clean
     laps. The newest `limit` laps are listed; the statistics cover all."""
     row = await asyncio.to_thread(_session_row, db, session_id)
+    tables: TableCache = request.app.state.session_laps
     return await asyncio.to_thread(
-        _session_table, row, readers, _frame_times(request), _source(source), limit
+        _session_table, row, readers, _frame_times(request), tables, _source(source), limit
     )
 
 

@@ -256,3 +256,19 @@ def test_a_lap_of_no_or_negative_time_is_invalid() -> None:
         (10.0, True),
     ]
     assert table.stats.best_s == pytest.approx(10.0) and "not positive" in (table.laps[1].reason or "")
+
+
+def test_the_table_cache_derives_once_per_key_and_drops_the_oldest() -> None:
+    from server.laps import TableCache
+
+    cache, calls = TableCache(size=2), []
+
+    def derive(n: int) -> Any:
+        calls.append(n)
+        return derive_laps(sim_laps([10.0] * n))
+
+    assert cache.get("a", lambda: derive(1)).stats.laps == 1
+    assert cache.get("a", lambda: derive(9)).stats.laps == 1 and calls == [1]  # cached
+    cache.get("b", lambda: derive(2))
+    cache.get("c", lambda: derive(3))  # "a" goes
+    assert cache.get("a", lambda: derive(4)).stats.laps == 4 and calls == [1, 2, 3, 4]
