@@ -6,6 +6,7 @@ import logging
 import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from typing import TypeVar
 
 from sqlalchemy import (
     Boolean,
@@ -34,6 +35,9 @@ DELETED = "deleted"
 
 class Base(DeclarativeBase):
     pass
+
+
+R = TypeVar("R", bound=Base)
 
 
 class SessionRow(Base):
@@ -226,13 +230,7 @@ class Database:
 
     def update_session(self, session_id: str, **fields: object) -> SessionRow | None:
         """Set columns of one session (e.g. the metadata mirrored from session.json); None when unknown."""
-        with self.session() as s:
-            row = s.get(SessionRow, session_id)
-            if row is None:
-                return None
-            for k, v in fields.items():
-                setattr(row, k, v)
-            return row
+        return self._update(SessionRow, session_id, fields)
 
     def remove_session(self, session_id: str) -> None:
         """Forget a session for good (after its files were purged)."""
@@ -305,8 +303,12 @@ class Database:
 
     def update_job(self, job_id: str, **fields: object) -> JobRow | None:
         """Set columns of one job; returns the updated row (None when there is no such job)."""
+        return self._update(JobRow, job_id, fields)
+
+    def _update(self, table: type[R], key: str, fields: dict[str, object]) -> R | None:
+        """Set columns of the row of `table` with primary key `key`; None when there is none."""
         with self.session() as s:
-            row = s.get(JobRow, job_id)
+            row = s.get(table, key)
             if row is None:
                 return None
             for k, v in fields.items():

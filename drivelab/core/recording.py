@@ -197,6 +197,16 @@ def check_text(value: Any, what: str, max_chars: int, *, one_line: bool = False)
     return value
 
 
+def check_labels(name: Any, notes: Any, tags: Iterable[Any], speed_label: Any) -> None:
+    """The operator's metadata of a session (name, notes, tags, speed label); ValueError names the field."""
+    check_tags(tags)
+    if speed_label is not None:
+        check_tag(speed_label, "speed label")
+    if name is not None:
+        check_text(name, "name", MAX_NAME_CHARS, one_line=True)
+    check_text(notes, "notes", MAX_NOTES_CHARS)
+
+
 @dataclass(frozen=True)
 class SessionMeta:
     """Session metadata, stored as session.json: the durable truth that travels with the folder (the
@@ -225,12 +235,7 @@ class SessionMeta:
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_tags(self.tags)
-        if self.speed_label is not None:
-            check_tag(self.speed_label, "speed label")
-        if self.name is not None:
-            check_text(self.name, "name", MAX_NAME_CHARS, one_line=True)
-        check_text(self.notes, "notes", MAX_NOTES_CHARS)
+        check_labels(self.name, self.notes, self.tags, self.speed_label)
         if self.pipelined is not None and not isinstance(self.pipelined, bool):
             raise ValueError(f"pipelined must be true, false or null, got {self.pipelined!r}")
         for field_name in ("session_id", "car_id", "source"):
@@ -308,12 +313,7 @@ class SessionLabels:
     speed_label: str | None = None
 
     def __post_init__(self) -> None:
-        check_tags(self.tags)
-        if self.speed_label is not None:
-            check_tag(self.speed_label, "speed label")
-        if self.name is not None:
-            check_text(self.name, "name", MAX_NAME_CHARS, one_line=True)
-        check_text(self.notes, "notes", MAX_NOTES_CHARS)
+        check_labels(self.name, self.notes, self.tags, self.speed_label)
 
 
 def _not_an_object(value: Any) -> dict[str, Any]:
