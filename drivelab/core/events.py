@@ -27,11 +27,15 @@ MAX_RANGES = 2048  # per event; more marks in one request become several events 
 
 
 class EventKind(StrEnum):
-    """What happened. The car sends lap/infraction (from the simulator or a detector), watchdog, fault,
-    model, reset; the server records operator commands and marks."""
+    """What happened. The car sends lap/infraction (from the simulator or a detector), turn (the simulator),
+    watchdog, fault, model, reset; the server records operator commands and marks."""
 
     LAP = "lap"
     INFRACTION = "infraction"
+    # One turn of one lap driven (the simulator's ground truth, drivelab/sim/margins.py): data turn (1 = the
+    # first after the start line), direction, inside_cm / outside_cm (largest excursions), margin_cm (closest
+    # approach of a body corner to an edge; 0 on a hit), hit, duration_s; `time`: when the car entered it.
+    TURN = "turn"
     MARK = "mark"  # an operator's mark on the timeline (e.g. "lap here", "bad frames")
     DELETE = "delete"  # frames marked deleted (restorable)
     RESTORE = "restore"  # deletion marks taken back
@@ -60,6 +64,7 @@ CAR_EVENT_KINDS: frozenset[EventKind] = frozenset(
     {
         EventKind.LAP,
         EventKind.INFRACTION,
+        EventKind.TURN,
         EventKind.WATCHDOG,
         EventKind.FAULT,
         EventKind.MODEL,

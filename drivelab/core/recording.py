@@ -71,9 +71,10 @@ from drivelab.core.wire import FrameHeader
 # 1: the first landing (frames only, deletion marks in deleted.json). 2: + events.dlrec, deletion marks as
 # events, frame headers are StoredFrame (with "type"). 3: frames may carry battery_v. 4: session.json carries
 # name, notes (text), tags, speed_label, teacher_speed_m_s, pipelined and track; the former "notes" object is
-# "provenance"; events may be lap_reject / lap_split. A reader reads every version up to its own and
-# refuses newer ones (their records may hold fields it does not know).
-FORMAT_VERSION = 4
+# "provenance"; events may be lap_reject / lap_split. 5: frames may carry frame_age_ms; events may be turn
+# (the simulator's per-turn excursion margins). A reader reads every version up to its own and refuses newer
+# ones (their records may hold fields or event kinds it does not know).
+FORMAT_VERSION = 5
 META_FILE = "session.json"
 DELETED_FILE = "deleted.json"
 EVENTS_FILE = "events.dlrec"

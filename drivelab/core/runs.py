@@ -23,8 +23,10 @@ A run spec
     None: measured, which makes a headless run depend on the host), pipelined (False: one frame at a time,
     the paper's setup), laps (flying laps to count), track (a simulator track name; None: the default;
     checked by the executor that knows the tracks), seed (the simulator's; the same spec and seed give the
-    same result headless), max_infractions (stop early once that many wall hits: a safety stop for live
-    cars, and a search step's early end), name, tags.
+    same result headless), variance (the simulator's lab variance, drivelab/core/variance.py: "all",
+    "none" or a comma-separated list of sources; headless only, a real car has its lab's own),
+    max_infractions (stop early once that many wall hits: a safety stop for live cars, and a search step's
+    early end), name, tags.
 
 Laps (how `results_from_events` counts them)
     - One lap source: the one asked for, else the best present in the events: sim (ground truth) > detector
@@ -40,6 +42,10 @@ Laps (how `results_from_events` counts them)
       are not counted.
     - A lap is clean when it has no infraction and no interruption (a `reset`, `estop` or `watchdog` event
       during it: the car was stopped or moved by hand).
+    - A `turn` event (the simulator's excursion margins of one turn, drivelab/sim/margins.py) belongs to a
+      lap as an infraction does, by its time (when the car entered the turn): `LapResult.turns`; one whose
+      data is not a turn's is left out. `RunResult.turns` sums them up per turn over the counted laps
+      (`turn_summary`): near misses beside the hit counts.
 
 Figures: infractions = the sum over counted laps; infractions_per_10_laps = 10 x infractions / laps;
 mean_clean_lap_s = the mean time of clean laps, **None meaning infinity** (no clean lap: the paper's ∞).
@@ -77,6 +83,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from drivelab.core.errors import DrivelabError
 from drivelab.core.events import Event, EventKind, EventSource
 from drivelab.core.recording import MAX_NAME_CHARS, check_tags, check_text
+from drivelab.core.variance import variance_sources, variance_text
 
 MAX_RUN_LAPS = 1000
 MAX_DELAY_MS = 1000.0
@@ -183,6 +190,7 @@ class _RunSettings(_Model):
     pipelined: bool = False
     track: str | None = None
     seed: Seed = 0
+    variance: str = "all"  # the simulator's lab variance: all, none or sources (core/variance.py)
     name: str | None = None
     tags: Tags = Field(default_factory=list)
 
@@ -190,6 +198,11 @@ class _RunSettings(_Model):
     @classmethod
     def _track(cls, v: str | None) -> str | None:
         return _check_track(v)
+
+    @field_validator("variance")
+    @classmethod
+    def _variance(cls, v: str) -> str:
+        return variance_text(variance_sources(v))  # the canonical text: 'all', 'none', 'compute,pace'
 
     @field_validator("name")
     @classmethod
@@ -240,6 +253,22 @@ class RunSpec(_RunSettings):
 # ---- results -----------------------------------------------------------------------------------------------
 
 
+Direction = Literal["left", "right"]
+
+
+class TurnMargin(_Model):
+    """One turn of one lap, from the simulator's `turn` event (drivelab/sim/margins.py): the largest
+    excursions of the body centre towards the inside and the outside of the turn, and the smallest distance
+    of a body corner to a track edge (cm; 0 with `hit` when it crossed one)."""
+
+    turn: Annotated[int, Field(ge=1)]  # 1 = the first turn after the start line
+    direction: Direction
+    inside_cm: Annotated[float, Field(ge=0.0)]
+    outside_cm: Annotated[float, Field(ge=0.0)]
+    margin_cm: Annotated[float, Field(ge=0.0)]
+    hit: bool
+
+
 class LapResult(_Model):
     """One counted (flying) lap: its number in the session's lap source, time, infractions, cleanliness."""
 
@@ -250,6 +279,7 @@ class LapResult(_Model):
     start_time: float | None = None  # car clock s of the crossing that began it
     end_time: float | None = None  # car clock s of the crossing that ended it
     end_seq: int | None = None  # the frame at the crossing, when known
+    turns: list[TurnMargin] = Field(default_factory=list)  # its turns in driving order ([]: no turn events)
 
 
 @dataclass(frozen=True)
@@ -274,7 +304,7 @@ def results_from_events(
     source: EventSource | str | None = None,
     max_laps: int | None = None,
 ) -> EventLaps:
-    """Turn a session's (or a run's slice of a session's) lap and infraction events into LapResults.
+    """Turn a session's (or a run's slice of a session's) lap, infraction and turn events into LapResults.
 
     The rules are the module docstring's: one lap source (asked for, or the most trusted present), the first
     crossing closes the uncounted out lap, infractions fall into laps by car-clock time (else stream order),
@@ -305,6 +335,10 @@ def results_from_events(
             counts[k] += 1
         else:
             interrupted[k] = True
+    turns: list[list[TurnMargin]] = [[] for _ in range(len(crossings) + 1)]
+    for i, e in enumerate(evs):
+        if e.kind == EventKind.TURN and (margin := _turn_margin(e)) is not None:
+            turns[lap_index(i, e)].append(margin)
 
     results: list[LapResult | None] = []  # per crossing; None: a first crossing without a time
     prev: Event | None = None
@@ -325,6 +359,7 @@ def results_from_events(
                     start_time=start,
                     end_time=e.time,
                     end_seq=e.seq,
+                    turns=turns[k],
                 )
             )
         prev = e
@@ -335,6 +370,49 @@ def results_from_events(
     return EventLaps(
         laps=cut, out_lap=results[0] if results else None, source=src, uncounted_infractions=uncounted
     )
+
+
+def _turn_margin(event: Event) -> TurnMargin | None:
+    """A turn event's margins; None for one whose data is not a turn's (it is left out of the laps)."""
+    d = event.data
+    try:
+        return TurnMargin.model_validate({k: d.get(k) for k in TurnMargin.model_fields})
+    except ValueError:
+        return None
+
+
+class TurnSummary(_Model):
+    """One turn over a run's counted laps: how close the car came to a wall in it, how far out it went."""
+
+    turn: int
+    direction: Direction
+    laps: int  # counted laps with a record of this turn
+    hits: int  # of those, the laps with a wall hit in this turn
+    min_margin_cm: float  # 0 when it was hit
+    mean_margin_cm: float
+    max_inside_cm: float
+    max_outside_cm: float
+
+
+def turn_summary(laps: Sequence[LapResult]) -> list[TurnSummary]:
+    """Per turn (in turn order) over `laps`: hits, smallest and mean wall margin, largest excursions."""
+    by_turn: dict[tuple[int, Direction], list[TurnMargin]] = {}
+    for lap in laps:
+        for m in lap.turns:
+            by_turn.setdefault((m.turn, m.direction), []).append(m)
+    return [
+        TurnSummary(
+            turn=turn,
+            direction=direction,
+            laps=len(ms),
+            hits=sum(m.hit for m in ms),
+            min_margin_cm=min(m.margin_cm for m in ms),
+            mean_margin_cm=round(math.fsum(m.margin_cm for m in ms) / len(ms), 2),
+            max_inside_cm=max(m.inside_cm for m in ms),
+            max_outside_cm=max(m.outside_cm for m in ms),
+        )
+        for (turn, direction), ms in sorted(by_turn.items())
+    ]
 
 
 @dataclass(frozen=True)
@@ -387,6 +465,7 @@ class RunResult(_Model):
     finished_at: float  # unix s
     throttle_per_lap: list[float] | None = None  # lap_time runs of a model: each counted lap's throttle
     teacher_speed_per_lap: list[float] | None = None  # lap_time runs of the teacher: each lap's speed m/s
+    turns: list[TurnSummary] = Field(default_factory=list)  # per turn over the counted laps (sim only)
 
     @classmethod
     def build(cls, *, spec: RunSpec, derived: EventLaps, **fields: Any) -> RunResult:
@@ -402,6 +481,7 @@ class RunResult(_Model):
             infractions_per_10_laps=fig.infractions_per_10_laps,
             mean_clean_lap_s=fig.mean_clean_lap_s,
             clean_laps=fig.clean_laps,
+            turns=turn_summary(derived.laps),
             **fields,
         )
 
@@ -512,6 +592,7 @@ class SearchSpec(_RunSettings):
             max_infractions=max_infractions,
             track=self.track,
             seed=self.seed,
+            variance=self.variance,
             name=self.name,
             tags=self.tags,
         )

@@ -188,7 +188,8 @@ class FrameHeader(_Msg):
     label: Unit | None = None  # teacher steering in sim, the human's steering when a model runs in shadow
     mode: Mode
     compute_ms: Millis | None = None
-    latency_ms: Millis | None = None  # capture -> command applied
+    latency_ms: Millis | None = None  # capture -> command applied (includes frame_age_ms)
+    frame_age_ms: Millis | None = None  # capture -> the drive loop took the frame (the camera runs free)
     speed: Annotated[float, Field(ge=-100.0, le=100.0)] | None = None
     pose: Pose | None = None
     battery_v: Annotated[float, Field(ge=0.0, le=100.0)] | None = None  # motor battery, where measured

@@ -30,6 +30,8 @@ from drivelab.core.runs import (
     TeacherPilot,
     TeacherSpeed,
     ThrottleSpeed,
+    TurnMargin,
+    TurnSummary,
 )
 from drivelab.core.viewer import CarPublic, ModelPushPublic, RecordingPublic, TargetPublic
 from drivelab.core.wire import TrackOutline
@@ -76,6 +78,8 @@ SCHEMAS: dict[type[BaseModel], str] = {
     RunSpec: "RunSpec",
     RunResult: "RunResult",
     LapResult: "LapResult",
+    TurnMargin: "TurnMargin",
+    TurnSummary: "TurnSummary",
     SearchSpec: "SearchSpec",
     SearchStep: "SearchStep",
     SearchResult: "SearchResult",

@@ -104,8 +104,8 @@ def test_session_json_before_format_4_reads_its_notes_object_as_provenance(tmp_p
     raw = (path / rec.META_FILE).read_text().replace('"notes": {}', '"notes": {"tub": {"path": "/t"}}')
     (path / rec.META_FILE).write_text(raw.replace('"format_version": 1', '"format_version": 3'))
     assert rec.read_meta(path).provenance == {"tub": {"path": "/t"}} and rec.read_meta(path).notes == ""
-    with rec.SessionWriter.open(path):  # resuming upgrades session.json to format 4, keeping what it said
+    with rec.SessionWriter.open(path):  # resuming upgrades session.json to the current format
         pass
     data = rec.read_meta(path).to_json()
-    assert data["format_version"] == rec.FORMAT_VERSION == 4
+    assert data["format_version"] == rec.FORMAT_VERSION == 5
     assert data["provenance"] == {"tub": {"path": "/t"}} and data["notes"] == "" and data["tags"] == []

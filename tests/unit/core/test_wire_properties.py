@@ -107,6 +107,7 @@ frame_headers = model(
     mode=modes,
     compute_ms=opt(millis),
     latency_ms=opt(millis),
+    frame_age_ms=opt(millis),
     speed=opt(st.floats(-100.0, 100.0)),
     pose=opt(st.tuples(seconds, seconds, seconds)),
     battery_v=opt(st.floats(0.0, 100.0)),
