@@ -1,7 +1,8 @@
 """The drive loop: camera -> pilot -> actuators at a fixed rate, with the paper's compute-delay pipeline.
 
 A frame becomes available at T (after `backend.read()`); the pilot computes for c seconds (its measured wall
-time, or a nominal figure such as the paper's 24 ms on a Raspberry Pi 4); the command is held for the
+time, or a nominal figure such as the paper's 24 ms on a Raspberry Pi 4, constant or drawn per frame with the
+paper's spread: `DelayConfig.compute_spread`); the command is held for the
 artificial delay d and reaches `backend.apply` at T + c + d (the backend then adds its own actuator delay).
 
 - One frame at a time (the paper's car, and Donkey's vehicle loop): the next frame is taken when the pilot
@@ -28,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from car_agent.compute_time import ComputeTimes
 from drivelab.core.errors import DrivelabError
 from drivelab.core.types import STOP, CarBackend, Clock, Command, Observation
 
@@ -48,6 +50,10 @@ class DelayConfig:
     compute: Literal["measured", "nominal"] = "measured"
     nominal_compute_s: float = 0.024  # the paper's mean compute time on a Raspberry Pi 4
     pipelined: bool = False
+    # nominal only: each frame's compute time is drawn (car_agent/compute_time.py: mean nominal_compute_s,
+    # p99 40/24 of it, the paper's Pi 4) from a generator seeded by `seed`, instead of the constant
+    compute_spread: bool = False
+    seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("artificial_delay_s", "nominal_compute_s"):
@@ -56,6 +62,10 @@ class DelayConfig:
                 raise ValueError(f"{name} must be a finite number of seconds in [0, 10], got {value!r}")
         if self.compute not in ("measured", "nominal"):
             raise ValueError(f"compute must be 'measured' or 'nominal', got {self.compute!r}")
+        if not isinstance(self.compute_spread, bool):
+            raise ValueError(f"compute_spread must be true or false, got {self.compute_spread!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**64:
+            raise ValueError(f"seed must be an integer in [0, 2**64), got {self.seed!r}")
 
 
 @dataclass(frozen=True)
@@ -69,6 +79,7 @@ class StepRecord:
     apply_time: float  # clock time when applied
     latency_s: float  # apply_time - obs.capture_time
     gated: bool = False  # True when the gate turned the command into STOP
+    frame_age_s: float = 0.0  # how old the frame was when the loop took it: ready - obs.capture_time
 
 
 Sink = Callable[[StepRecord], None]
@@ -88,6 +99,7 @@ class LoopStats:
     ended_at: float = 0.0
     latencies_s: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
     compute_s: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
+    frame_ages_s: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
 
     def summary(self) -> dict[str, float | int]:
         elapsed = max(self.ended_at - self.started_at, 1e-9)
@@ -108,6 +120,9 @@ class LoopStats:
             out["latency_ms_p99"] = round(float(np.percentile(lat, 99)), 3)
         if comp.size:
             out["compute_ms_p50"] = round(float(np.median(comp)), 3)
+        age = np.asarray(self.frame_ages_s, dtype=np.float64) * 1000.0
+        if age.size:
+            out["frame_age_ms_p50"] = round(float(np.median(age)), 3)
         return out
 
 
@@ -117,6 +132,7 @@ class _Pending:
     obs: Observation
     command: Command
     compute_s: float
+    ready: float  # clock time when backend.read() returned the frame
 
 
 class DriveLoop:
@@ -152,6 +168,7 @@ class DriveLoop:
         self._wall = wall
         self._max_read_errors = max_read_errors
         self._pending: deque[_Pending] = deque()
+        self._compute_times: ComputeTimes | None = None  # the drawn compute times (delay.compute_spread)
         self.stats = LoopStats()
 
     @property
@@ -168,6 +185,7 @@ class DriveLoop:
         """Drive until `stop` is set, `max_frames` frames were decided, or the clock reaches `until`."""
         stats = self.stats = LoopStats(started_at=self.clock.now())
         self._pending.clear()
+        self._compute_times = None  # each run draws its compute times afresh from delay.seed
         next_capture = self.clock.now()
         consecutive_read_errors = 0
         try:
@@ -208,9 +226,8 @@ class DriveLoop:
                 compute_s = max(compute_s, self.clock.now() - ready)  # a real clock may have run past it
                 stats.frames += 1
                 stats.compute_s.append(compute_s)
-                self._pending.append(
-                    _Pending(ready + compute_s + self.delay.artificial_delay_s, obs, command, compute_s)
-                )
+                due = ready + compute_s + self.delay.artificial_delay_s
+                self._pending.append(_Pending(due, obs, command, compute_s, ready))
                 if self.delay.pipelined:
                     next_capture = scheduled + self.period
                     now = self.clock.now()
@@ -244,7 +261,15 @@ class DriveLoop:
                 log.exception("pilot failed on frame %d (%d errors); STOP", obs.seq, self.stats.pilot_errors)
             command = STOP
         measured = self._wall() - t0
-        compute_s = self.delay.nominal_compute_s if self.delay.compute == "nominal" else measured
+        delay = self.delay
+        if delay.compute == "measured":
+            compute_s = measured
+        elif delay.compute_spread:
+            if self._compute_times is None or self._compute_times.seed != delay.seed:
+                self._compute_times = ComputeTimes(delay.seed)
+            compute_s = self._compute_times.draw(delay.nominal_compute_s)
+        else:
+            compute_s = delay.nominal_compute_s
         return command, max(compute_s, 0.0)
 
     def _apply(self, pending: _Pending) -> None:
@@ -263,9 +288,11 @@ class DriveLoop:
             apply_time=now,
             latency_s=now - pending.obs.capture_time,
             gated=gated,
+            frame_age_s=pending.ready - pending.obs.capture_time,
         )
         self.stats.decisions += 1
         self.stats.latencies_s.append(record.latency_s)
+        self.stats.frame_ages_s.append(record.frame_age_s)
         for sink in self.sinks:
             try:
                 sink(record)

@@ -32,6 +32,7 @@ def frame_header(record: StepRecord, decision: Decision | None, mode: wire.Mode)
         mode=decision.mode if decision else mode,
         compute_ms=min(record.compute_s * 1e3, 600_000.0),
         latency_ms=min(max(record.latency_s * 1e3, 0.0), 600_000.0),
+        frame_age_ms=min(max(record.frame_age_s * 1e3, 0.0), 600_000.0),
         speed=finite_or_none(record.obs.speed),
         battery_v=finite_or_none(record.obs.battery_v, 0.0),
         pose=decision.pose if decision else None,
