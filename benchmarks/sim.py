@@ -1,9 +1,12 @@
 """Benchmark: frames per second of the simulated car's full loop on one core, and its ratio to real time.
 
 Full loop = the car agent's DriveLoop under a VirtualClock: 200 Hz physics, the expert teacher, and the camera
-renderer with every effect on (sensor noise, motion blur, lighting drift), 20 Hz decisions, 24 ms nominal
-compute (the paper's Raspberry Pi 4). Also timed: the renderer alone, physics + teacher without frames, and
-the full loop with the predictive teacher (100 ms delay, pipelined).
+renderer with every effect on (sensor noise, motion blur, auto exposure and its drift, the room's lighting
+variance, mip-mapped textures), 20 Hz decisions, 24 ms nominal compute (the paper's Raspberry Pi 4). Also
+timed: the renderer alone, physics + teacher without frames, and the full loop with the predictive teacher
+(100 ms delay, pipelined). Also measured (not timed): the camera's consecutive-frame mean squared difference
+at the paper's slow and fast regimes (drivelab/sim/frame_stats.py; the paper: 22.4 and 38.2), and the expert
+teacher's lap-time spread over 10 laps with the lab's variance on (the paper's human expert: sd 0.414 s).
 Figures are medians over repeats, measured in this one run. Last line: one JSON object.
 """
 
@@ -18,6 +21,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 
 import cv2  # noqa: E402
@@ -26,6 +30,8 @@ import numpy as np  # noqa: E402
 from car_agent.drive import DelayConfig, DriveLoop  # noqa: E402
 from drivelab.core.types import Observation  # noqa: E402
 from drivelab.sim import SimConfig, make_sim  # noqa: E402
+from drivelab.sim.frame_stats import frame_msd  # noqa: E402
+from drivelab.sim.variance import lab_delay  # noqa: E402
 
 HZ = 20.0
 
@@ -50,12 +56,27 @@ def full_loop(frames: int, speed: str, seed: int, predictive: bool = False) -> f
 
 def render_only(frames: int, seed: int) -> float:
     car = make_sim(SimConfig(seed=seed))
-    renderer, rng = car.sim.renderer, np.random.default_rng(0)
+    renderer = car.sim.renderer
     poses = [car.sim.track.pose_at(0.017 * i) for i in range(frames)]
     t0 = time.perf_counter()
     for i, (x, y, h) in enumerate(poses):
-        renderer.render(x, y, h, 1.2, 0.8, i / HZ, rng)
+        renderer.render(x, y, h, 1.2, 0.8, i / HZ, i)
     return frames / (time.perf_counter() - t0)
+
+
+def expert_lap_sd(laps: int, seed: int) -> tuple[float, float, int]:
+    """(sd, mean) of the expert's lap times over `laps` laps after the out lap, lab variance on; wall hits."""
+    config = SimConfig(seed=seed)
+    car = make_sim(config, speed="expert")
+    delay = lab_delay(DelayConfig(compute="nominal"), config)
+    loop = DriveLoop(car.backend, car.teacher, car.clock, hz=HZ, delay=delay)
+    stop = threading.Event()
+    loop.sinks.append(lambda _: stop.set() if len(car.sim.laps) > laps else None)
+    loop.run(stop, until=(laps + 1) * 30.0)
+    times = [lap.lap_time for lap in car.sim.laps[1 : laps + 1]]
+    if len(times) < 2:
+        return float("nan"), float("nan"), car.sim.infractions
+    return statistics.stdev(times), statistics.fmean(times), car.sim.infractions
 
 
 def physics_and_teacher(frames: int, speed: str, seed: int) -> float:
@@ -83,6 +104,10 @@ def main() -> int:
     render = [render_only(frames // 2, seed) for seed in range(repeats)]
     physics = [physics_and_teacher(frames // 2, args.speed, seed) for seed in range(repeats)]
     predictive = [full_loop(frames // 2, args.speed, seed, predictive=True) for seed in range(repeats)]
+    msd_seeds = (0,) if args.quick else (0, 1, 2)
+    msd_slow = frame_msd("slow", seeds=msd_seeds)
+    msd_fast = frame_msd("fast", seeds=msd_seeds)
+    lap_sd, lap_mean, lap_hits = expert_lap_sd(10, 0)
     fps = statistics.median(full)
     rows = [
         ("full loop (physics 200 Hz + teacher + render, all effects)", fps, full),
@@ -97,12 +122,24 @@ def main() -> int:
     print(
         f"target >= 1000 frames/s (50x real time; prototype 600-690): full loop at {fps / 1000:.2f}x target"
     )
+    print(
+        f"consecutive-frame MSD (JPEG q90, seeds {msd_seeds[0]}..{msd_seeds[-1]}): slow {msd_slow:.1f}, fast "
+        f"{msd_fast:.1f}, ratio {msd_fast / msd_slow:.2f} (paper 22.4, 38.2, 1.71; target within x1.5, ratio "
+        "1.5-1.9)"
+    )
+    print(
+        f"expert teacher, 10 laps, lab variance on: lap time {lap_mean:.2f} s, sd {lap_sd:.3f} s, "
+        f"{lap_hits} wall hits (the paper's human expert: 8.33 s, sd 0.414 s)"
+    )
     figures = {
         "frames_per_s": round(fps, 1),
         "realtime_factor": round(fps / HZ, 1),
         "render_frames_per_s": round(statistics.median(render), 1),
         "physics_teacher_frames_per_s": round(statistics.median(physics), 1),
         "predictive_frames_per_s": round(statistics.median(predictive), 1),
+        "frame_msd_slow": round(msd_slow, 2),
+        "frame_msd_fast": round(msd_fast, 2),
+        "lap_sd_expert_s": round(lap_sd, 4),
         "physics_hz": 200,
         "speed": args.speed,
         "frames": frames,

@@ -1,7 +1,8 @@
 """The simulated car: track, physics, fisheye camera, expert teacher, laps and wall hits (numpy + OpenCV).
 
 Public API: SimConfig, Simulator, Truth, SimBackend, VirtualClock, Teacher, SpeedPlan, REGIMES, make_sim,
-SimCar, LapEvent, InfractionEvent, Track, get_track, load_track_file, CarParams, CameraParams, the errors.
+SimCar, LapEvent, InfractionEvent, TurnEvent, Track, get_track, load_track_file, CarParams, CameraParams,
+LabVariance, load_car_file, the errors.
 Names load on first use (PEP 562), so `drivelab --help` and `drivelab.sim.cli` do not import numpy or OpenCV.
 """
 
@@ -13,27 +14,31 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from drivelab.sim.backend import SimBackend, SimCar, SimClosedError, VirtualClock, make_sim
     from drivelab.sim.camera import CameraParams
+    from drivelab.sim.carfile import load_car_file
     from drivelab.sim.config import SimConfig
     from drivelab.sim.errors import SimConfigError, SimError, TrackError
-    from drivelab.sim.events import InfractionEvent, LapEvent, SimEvent
+    from drivelab.sim.events import InfractionEvent, LapEvent, SimEvent, TurnEvent
     from drivelab.sim.physics import CarParams
     from drivelab.sim.teacher import REGIMES, SpeedPlan, Teacher, parse_speed
     from drivelab.sim.track import Track
     from drivelab.sim.trackfile import load_track_file, track_from_spec
     from drivelab.sim.tracks import get_track
+    from drivelab.sim.variance import LabVariance
     from drivelab.sim.world import Simulator, Truth
 
 _WHERE = {
     "backend": ("SimBackend", "SimCar", "SimClosedError", "VirtualClock", "make_sim"),
     "camera": ("CameraParams",),
+    "carfile": ("load_car_file",),
     "config": ("SimConfig",),
     "errors": ("SimConfigError", "SimError", "TrackError"),
-    "events": ("InfractionEvent", "LapEvent", "SimEvent"),
+    "events": ("InfractionEvent", "LapEvent", "SimEvent", "TurnEvent"),
     "physics": ("CarParams",),
     "teacher": ("REGIMES", "SpeedPlan", "Teacher", "parse_speed"),
     "track": ("Track",),
     "trackfile": ("load_track_file", "track_from_spec"),
     "tracks": ("get_track",),
+    "variance": ("LabVariance",),
     "world": ("Simulator", "Truth"),
 }
 _MODULE_OF = {name: module for module, names in _WHERE.items() for name in names}
@@ -43,6 +48,7 @@ __all__ = [
     "CameraParams",
     "CarParams",
     "InfractionEvent",
+    "LabVariance",
     "LapEvent",
     "SimBackend",
     "SimCar",
@@ -57,8 +63,10 @@ __all__ = [
     "Track",
     "TrackError",
     "Truth",
+    "TurnEvent",
     "VirtualClock",
     "get_track",
+    "load_car_file",
     "load_track_file",
     "make_sim",
     "parse_speed",

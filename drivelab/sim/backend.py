@@ -3,6 +3,9 @@
 Virtual time (`VirtualClock`): `now()` is sim time and `sleep_until(t)` steps the physics to t, so the drive
 loop runs as fast as the CPU allows. Real time (`SimBackend(..., realtime=True)`): every read/apply first
 advances the physics to the wall clock, and capture times are on that clock (RealClock), as on a real car.
+
+The camera runs free (drivelab/sim/camera.py): `read()` takes the newest frame it has not returned before,
+captured 0 to one frame period (plus half the exposure) earlier, and renders only that one.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from drivelab.core.events import Event, EventKind, EventSource
 from drivelab.core.types import Clock, Command, Observation, RealClock
 from drivelab.sim.config import SimConfig
 from drivelab.sim.errors import SimError
-from drivelab.sim.events import LapEvent, SimEvent
+from drivelab.sim.events import LapEvent, SimEvent, TurnEvent
 from drivelab.sim.teacher import SpeedPlan, Teacher
 from drivelab.sim.world import Simulator
 
@@ -27,6 +30,7 @@ log = logging.getLogger(__name__)
 
 OUTLINE_STEP_M = 0.05  # spacing of the centreline points sent for maps
 MAX_CATCH_UP_S = 2.0  # real time: a larger lag behind the wall clock pauses the world instead
+MAX_FRAME_WAITS = 8  # read(): waits for a new frame before giving up (one is enough unless the clock stalls)
 
 
 class SimClosedError(SimError):
@@ -99,6 +103,8 @@ class SimBackend:
             self.clock = clock or VirtualClock(sim)
             self._origin = 0.0
         self._seq = 0
+        self._last_frame = -(2**62)  # index of the last camera capture returned
+        self._last_pose: tuple[float, float, float] | None = None  # where it was captured
         self._closed = False
         self._lock = threading.Lock()  # real time: the link thread may stop() while the loop reads
 
@@ -115,18 +121,49 @@ class SimBackend:
         self.sim.step_to(target)
 
     def read(self) -> Observation:
-        """Render the frame at the current sim time; capture_time is sim time (real time: the wall clock)."""
-        with self._lock:
-            if self._closed:
-                raise SimClosedError("the simulated car is closed")
-            self._sync()
-            image = self.sim.render()
-            self._seq += 1
-            self.sim.frame_seq = self._seq
-            car = self.sim.car
-            return Observation(
-                image, self._origin + self.sim.time, self._seq, speed=car.v, battery_v=car.battery_voltage()
-            )
+        """The newest frame of the free-running camera that this backend has not returned before.
+
+        Like the car's `ThreadedCamera` it never returns a frame twice: when the newest one was taken
+        already, it waits for the next (virtual time: steps the world to when that frame can be read; real
+        time: sleeps on the clock). Donkey's own camera part would hand the same frame over again; here seq
+        and capture_time both increase strictly. capture_time is the frame's capture instant (mid-exposure)
+        on this backend's clock; `speed` and `battery_v` are read now. Only the frames taken are rendered.
+        """
+        for _ in range(MAX_FRAME_WAITS):
+            with self._lock:
+                if self._closed:
+                    raise SimClosedError("the simulated car is closed")
+                self._sync()
+                sim = self.sim
+                cap = sim.captures.newest_readable(sim.time)
+                if cap is not None and cap.frame > self._last_frame:
+                    if sim.physics_time == 0.0:  # not stepped yet: the car is where it was (last) put down
+                        car = sim.car
+                        cap = cap._replace(x=car.x, y=car.y, yaw=car.yaw, speed=car.v, yaw_rate=0.0)
+                    image = sim.renderer.render(
+                        cap.x, cap.y, cap.yaw, cap.speed, cap.yaw_rate, cap.time, cap.frame
+                    )
+                    self._last_frame = cap.frame
+                    self._last_pose = (cap.x, cap.y, cap.yaw)
+                    self._seq += 1
+                    sim.frame_seq = self._seq
+                    car = sim.car
+                    t = self._origin + cap.time
+                    return Observation(image, t, self._seq, speed=car.v, battery_v=car.battery_voltage())
+                wake = self._next_frame_time(cap.frame if cap is not None else None)
+                if not self.realtime:
+                    sim.step_to(wake)
+                    continue
+            self.clock.sleep_until(self._origin + wake)
+        raise SimError(f"the simulated camera gave no new frame after {MAX_FRAME_WAITS} waits")
+
+    def _next_frame_time(self, newest: int | None) -> float:
+        """Sim time at which the next frame not yet returned can be read (its capture recorded too)."""
+        sim = self.sim
+        log = sim.captures
+        k = max(self._last_frame + 1, newest + 1 if newest is not None else log.oldest_index)
+        # the world's steps land on the time asked for, so stepping to the capture instant records it
+        return max(log.readable_at(k), log.clock.time_of(k), sim.time)
 
     def apply(self, command: Command) -> Command:
         """Queue the clamped command into the actuator transport delay; returns it."""
@@ -170,13 +207,33 @@ class SimBackend:
         return wire.TrackOutline(name=track.name, width_m=track.width, centreline=points)
 
     def pose(self) -> tuple[float, float, float]:
-        """Ground-truth pose (x m, y m, yaw rad), for the frame header (a pilot never sees it)."""
+        """Ground-truth pose (x m, y m, yaw rad) where the last frame read was captured (the car's pose now
+        before the first), for the frame header (a pilot never sees it)."""
+        if self._last_pose is not None:
+            return self._last_pose
         car = self.sim.car
         return (car.x, car.y, car.yaw)
 
 
 def sim_event_to_event(ev: SimEvent) -> Event:
-    """A simulator lap or infraction as the shared session event (source sim, ground truth)."""
+    """A simulator lap, infraction or turn as the shared session event (source sim, ground truth)."""
+    if isinstance(ev, TurnEvent):  # time: when the car entered the turn's window (drivelab/sim/margins.py)
+        return Event(
+            kind=EventKind.TURN,
+            source=EventSource.SIM,
+            time=ev.time,
+            seq=ev.seq,
+            lap=ev.lap,
+            data={
+                "turn": ev.turn,
+                "direction": ev.direction,
+                "inside_cm": ev.inside_cm,
+                "outside_cm": ev.outside_cm,
+                "margin_cm": ev.margin_cm,
+                "hit": ev.hit,
+                "duration_s": round(ev.duration, 4),
+            },
+        )
     if isinstance(ev, LapEvent):
         return Event(
             kind=EventKind.LAP,

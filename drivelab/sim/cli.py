@@ -12,6 +12,10 @@ import sys
 from typing import Any
 
 SPEED_HELP = "slow (~24 s laps), fast (~15 s), expert (~8.3 s, curvature profile capped at 2.2 m/s) or m/s"
+VARIANCE_HELP = (
+    "a real lab's variance, drawn from the seed: all (default), none, or a comma-separated list of compute, "
+    "lighting, start_pose, friction, servo, battery, pace"
+)
 
 
 def add_commands(subparsers: Any) -> None:
@@ -48,9 +52,10 @@ def add_commands(subparsers: Any) -> None:
     preview.add_argument("--json", action="store_true", help="print the written paths and figures as JSON")
     preview.set_defaults(func=_preview)
 
-    from drivelab.sim import record_cli  # standard library only at import, like this module
+    from drivelab.sim import calibrate_cli, record_cli  # standard library only at import, like this module
 
     record_cli.add_command(sub, _common, _settings, _setup)
+    calibrate_cli.add_command(sub)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -62,18 +67,28 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--predictive", action="store_true", help="teacher forward-simulates its queued commands")
     p.add_argument("--track", default="tartu17", help="built-in track name or track JSON file")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    p.add_argument("--variance", default="all", help=VARIANCE_HELP)
+    p.add_argument("--car", metavar="FILE", help="car file of calibrated parameters (drivelab sim calibrate)")
     p.add_argument("--penalty-s", type=float, default=1.0, help="hold time after a wall hit (default 1 s)")
     p.add_argument("--no-effects", action="store_true", help="camera noise, blur and lighting drift off")
 
 
 def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    from dataclasses import replace
+
     from car_agent.drive import DelayConfig
     from drivelab.sim.config import SimConfig
     from drivelab.sim.teacher import parse_speed
+    from drivelab.sim.variance import parse_variance
 
     if args.laps is not None and args.laps < 1:
         raise ValueError("--laps must be at least 1")
-    config = SimConfig(track=args.track, seed=args.seed, penalty_s=args.penalty_s)
+    variance = parse_variance(args.variance)
+    config = SimConfig(track=args.track, seed=args.seed, penalty_s=args.penalty_s, variance=variance)
+    if args.car:
+        from drivelab.sim.carfile import load_car_file
+
+        config = replace(config, car=load_car_file(args.car))
     if args.no_effects:
         config = config.with_effects(False)
     delay = DelayConfig(
@@ -120,7 +135,8 @@ def _drive(args: argparse.Namespace) -> int:
     print(
         f"laps {len(out['laps'])}/{args.laps}, mean lap (from lap 2) {mean if mean is not None else '-'} s, "
         f"infractions {out['infractions']}, decisions {out['loop'].get('decision_hz', 0)} Hz, "
-        f"latency p50 {out['loop'].get('latency_ms_p50', '-')} ms, "
+        f"latency p50 {out['loop'].get('latency_ms_p50', '-')} ms "
+        f"(frame age {out['loop'].get('frame_age_ms_p50', '-')} ms), "
         f"{out['sim_time_s']:.1f} s sim in {out['wall_time_s']:.2f} s ({out['realtime_factor']}x real time)"
     )
     if not result.completed:
@@ -130,9 +146,12 @@ def _drive(args: argparse.Namespace) -> int:
 
 
 def _settings(args: argparse.Namespace, plan: Any) -> dict[str, Any]:
+    from drivelab.core.variance import variance_sources, variance_text
+
     return {
         "track": args.track,
         "seed": args.seed,
+        "variance": variance_text(variance_sources(args.variance)),  # the canonical text
         "speed": args.speed,
         "target_speed_m_s": plan.speed,
         "speed_profile": plan.profile,
@@ -142,6 +161,7 @@ def _settings(args: argparse.Namespace, plan: Any) -> dict[str, Any]:
         "pipelined": args.pipelined,
         "predictive": args.predictive,
         "effects": not args.no_effects,
+        "car_file": args.car,
     }
 
 

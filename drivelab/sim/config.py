@@ -1,4 +1,5 @@
-"""SimConfig: everything that defines one simulated world (track, seed, physics, camera, wall-hit penalty)."""
+"""SimConfig: everything that defines one simulated world (track, seed, physics, camera, wall-hit penalty, the
+lab's variance)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import dataclass, field, replace
 from drivelab.sim.camera import CameraParams
 from drivelab.sim.errors import SimConfigError
 from drivelab.sim.physics import CarParams
+from drivelab.sim.variance import LabVariance
 
 
 @dataclass(frozen=True)
@@ -20,6 +22,7 @@ class SimConfig:
     camera: CameraParams = field(default_factory=CameraParams)
     penalty_s: float = 1.0  # s the car is held at rest on the centreline after a wall hit
     start_progress: float = 0.0  # m along the centreline where the car starts (0 = on the start line)
+    variance: LabVariance = field(default_factory=LabVariance)  # a real lab's variance (sim/variance.py)
 
     def __post_init__(self) -> None:
         if not isinstance(self.track, str) or not self.track:
@@ -30,6 +33,11 @@ class SimConfig:
             raise SimConfigError(f"SimConfig.penalty_s must be within [0, 60] s, got {self.penalty_s!r}")
         if not math.isfinite(self.start_progress):
             raise SimConfigError("SimConfig.start_progress must be finite")
+        if not isinstance(self.variance, LabVariance):
+            raise SimConfigError(
+                f"SimConfig.variance must be a LabVariance (parse_variance('all'|'none'|...)), "
+                f"got {self.variance!r}"
+            )
 
     def with_effects(self, on: bool) -> SimConfig:
         """The same world with every camera effect (noise, motion blur, lighting drift) on or off."""

@@ -44,6 +44,7 @@ from drivelab.sim.config import SimConfig
 from drivelab.sim.errors import RecordError
 from drivelab.sim.session import SECONDS_PER_LAP_LIMIT
 from drivelab.sim.teacher import SpeedPlan, Teacher
+from drivelab.sim.variance import lab_delay
 from drivelab.sim.world import Simulator
 
 RecordMode = Literal["teacher", "pilot_steering", "pilot"]
@@ -284,14 +285,16 @@ def record_session(
 
     `model` drives in the pilot modes (the teacher still labels every frame); `labels` are the operator's
     name, notes, tags and speed label; `settings` (the command's flags) are stored in the metadata's
-    provenance; `stop` ends the run early (the frames so far are kept). `teacher_throttle` "constant": the
-    teacher steers at `plan.throttle` (the paper's setup). `on_event` sees every stored simulator event with
-    a `DriveControl` (pace changes, stop) — what `drivelab run` holds a lap time and stops on infractions
-    with. `finalize(staging, result)` runs once the session is closed and before it appears: the dict it
-    returns is merged into the metadata's provenance (a run's results travel with its session).
+    provenance, and the world's variance switches and draws under "lab" (`LabDraw.to_dict`); `stop` ends the
+    run early (the frames so far are kept). `teacher_throttle` "constant": the teacher steers at
+    `plan.throttle` (the paper's setup). `on_event` sees every stored simulator event with a `DriveControl`
+    (pace changes, stop) — what `drivelab run` holds a lap time and stops on infractions with.
+    `finalize(staging, result)` runs once the session is closed and before it appears: the dict it returns
+    is merged into the metadata's provenance (a run's results travel with its session).
     Raises RecordError (folder exists, write failed, a mode without its model) or SimError (bad world).
     """
-    delay = delay or DelayConfig(compute="nominal")
+    config = config or SimConfig()
+    delay = lab_delay(delay or DelayConfig(compute="nominal"), config)  # the compute spread of the world
     labels = labels or SessionLabels()
     if plan.mode != "teacher" and model is None:
         raise RecordError(f"mode {plan.mode!r} needs a model (an ONNX model artifact)")
@@ -306,7 +309,7 @@ def record_session(
         if p.exists():
             raise RecordError(f"{p} already exists: choose another session id")
 
-    sim = Simulator(config or SimConfig())
+    sim = Simulator(config)
     backend = SimBackend(sim)
     clock = VirtualClock(sim)
     latency = (delay.nominal_compute_s if delay.compute == "nominal" else 0.0) + delay.artificial_delay_s
@@ -344,7 +347,11 @@ def record_session(
             notes=labels.notes,
             tags=labels.tags,
             speed_label=labels.speed_label,
-            provenance={"recorded_by": recorded_by, "settings": dict(settings or {})},
+            provenance={
+                "recorded_by": recorded_by,
+                "settings": dict(settings or {}),
+                "lab": sim.lab.to_dict(),  # the variance switches and what this world drew
+            },
         )
     except ValueError as exc:  # what SessionMeta refuses that SessionLabels did not check
         raise RecordError(str(exc)) from None

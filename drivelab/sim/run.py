@@ -20,9 +20,11 @@ How the spec is driven
     server). The out lap is never judged. A first pace not given in the spec (`LapTimeSpeed.start`) is
     guessed from the target: the teacher's speed = track length / target; a model's throttle from
     `THROTTLE_LAP_TIMES` (measured: the teacher steering at constant throttle on tartu17, seed 0).
-    compute_ms is nominal (default 24 ms, the paper's Pi 4: a run is then a pure function of spec and seed);
-    None measures the host's compute time. The run drives spec.laps + 1 crossings (the out lap is not
-    counted), gives up after 120 sim seconds per lap, and stops once `max_infractions` wall hits happened.
+    compute_ms is nominal (default 24 ms, the paper's Pi 4: a run is then a pure function of spec and seed;
+    drawn per frame with the paper's spread, mean 24 / p99 40 ms, while spec.variance has compute on);
+    None measures the host's compute time. spec.variance switches the world's lab variance. The run drives
+    spec.laps + 1 crossings (the out lap is not counted), gives up after 120 sim seconds per lap, and stops
+    once `max_infractions` wall hits happened.
 
 Errors: RunSpecError (422: unknown track, a model pilot without its model or with another model's id),
 RecordError (the session could not be written), SimError (a bad world).
@@ -61,20 +63,22 @@ from drivelab.sim.config import SimConfig
 from drivelab.sim.record import DriveControl, RecordPlan, RecordProgress, RecordResult, record_session
 from drivelab.sim.teacher import SpeedPlan
 from drivelab.sim.tracks import BUILTIN_TRACKS, get_track
+from drivelab.sim.variance import parse_variance
 
 DEFAULT_TRACK = SimConfig().track
 RECORDED_BY = "drivelab run"
-# (throttle, flying-lap time s) of the teacher steering at constant throttle on tartu17, seed 0 (measured
-# with `drivelab run --pilot teacher --throttle T --laps 2`): the first throttle of a model's lap-time run.
-# At 0.8 the teacher hits walls (4 in 3 laps): the table ends at 0.7; faster targets start at 0.7.
+# (throttle, flying-lap time s) of the teacher steering at constant throttle on tartu17, seed 0, no lab
+# variance (measured with `run_headless(RunSpec(speed=ThrottleSpeed(T), laps=2, variance="none"))`, the
+# dynamic single-track car): the first throttle of a model's lap-time run. At 0.8 the teacher hits walls (2 in
+# 3 laps): the table ends at 0.7; faster targets start at 0.7.
 THROTTLE_LAP_TIMES: tuple[tuple[float, float], ...] = (
-    (0.15, 71.86),
-    (0.2, 36.51),
-    (0.3, 18.58),
-    (0.4, 12.57),
-    (0.5, 9.57),
-    (0.6, 7.80),
-    (0.7, 6.75),
+    (0.15, 69.95),
+    (0.2, 35.37),
+    (0.3, 17.94),
+    (0.4, 12.20),
+    (0.5, 9.47),
+    (0.6, 8.02),
+    (0.7, 7.21),
 )
 
 
@@ -307,7 +311,7 @@ def run_headless(
     record_session(
         sessions_dir,
         plan,
-        config=SimConfig(track=track, seed=spec.seed),
+        config=SimConfig(track=track, seed=spec.seed, variance=parse_variance(spec.variance)),
         speed=plan_speed,
         delay=delay,
         predictive=isinstance(spec.pilot, TeacherPilot) and spec.pilot.predictive,

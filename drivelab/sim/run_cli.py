@@ -4,12 +4,14 @@ The server's run job runs these as subprocesses; keep this contract stable:
 
     drivelab run    --spec FILE.json | (--throttle T | --teacher-speed M | --lap-time S) [--start X]
                     [--model DIR] [--predictive] [--delay-ms MS] [--compute-ms MS|measured] [--pipelined]
-                    [--laps N] [--track NAME] [--seed N] [--max-infractions N] [--name TEXT] [--tag TAG ...]
+                    [--laps N] [--track NAME] [--seed N] [--variance all|none|LIST] [--max-infractions N]
+                    [--name TEXT] [--tag TAG ...]
                     [--sessions-dir DIR | --data-dir DIR] [--session-id ID] [--car-id ID]
                     [--progress FILE.jsonl] [--json] [--quiet]
     drivelab search --spec FILE.json | --variable throttle|teacher_speed|lap_time --start X --step D
                     [--limit X] [--max-steps N] [--laps-per-step N] [--regular-hits N] [--step-back N]
-                    [--final-laps N] and the same pilot, delay, track, seed, label, folder and output flags
+                    [--final-laps N] and the same pilot, delay, track, seed, variance, label, folder and
+                    output flags
 
 --spec holds a `drivelab.core.runs.RunSpec` (`SearchSpec` for search) as JSON, and then no spec flag may be
 given; a model pilot's artifact is --model DIR (folder or .zip), loaded under the spec's model_id. Without
@@ -107,6 +109,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--track", help="track name (default tartu17)")
     p.add_argument("--seed", type=int, help="simulator seed (default 0)")
+    p.add_argument(
+        "--variance",
+        help="the simulator's lab variance, drawn from the seed: all (default), none, or a comma-separated "
+        "list of compute, lighting, start_pose, friction, servo, battery, pace",
+    )
     p.add_argument("--name", help="run name (one line)")
     p.add_argument("--tag", action="append", default=None, help="a tag (repeat for more)")
     p.add_argument("--sessions-dir", help="where the sessions go (default <data dir>/sessions)")
@@ -154,7 +161,7 @@ def _settings(args: argparse.Namespace, model_id: str | None) -> dict[str, Any]:
                 raise _BadFlags(
                     f"--compute-ms: a number of ms or 'measured', got {args.compute_ms!r}"
                 ) from None
-    for flag in ("pipelined", "track", "seed", "name"):
+    for flag in ("pipelined", "track", "seed", "variance", "name"):
         if getattr(args, flag) is not None:
             out[flag] = getattr(args, flag)
     if args.tag is not None:
@@ -195,7 +202,8 @@ def _load_as(path: str, model_id: str) -> Any:
 
 def _spec_from_file(args: argparse.Namespace, cls: Any, flags: tuple[str, ...]) -> tuple[Any, Any]:
     given = _given(
-        args, (*flags, "predictive", "pipelined", "tag", "compute_ms", "delay_ms", "track", "seed")
+        args,
+        (*flags, "predictive", "pipelined", "tag", "compute_ms", "delay_ms", "track", "seed", "variance"),
     )
     if given:
         raise _BadFlags(

@@ -4,7 +4,9 @@ This is what `drivelab sim drive`, `drivelab sim preview`, the benchmark and the
 
 The loop is `car_agent.drive.DriveLoop` with a `VirtualClock`: the delay pipeline is exactly the car agent's.
 Compute time is nominal by default (the paper's 24 ms on a Raspberry Pi 4): a measured compute time would make
-virtual-time runs depend on the host's speed, and no longer a pure function of the seed.
+virtual-time runs depend on the host's speed, and no longer a pure function of the seed. With the world's
+`variance.compute` on (the default) each frame's nominal compute time is drawn with the paper's spread (mean
+24 ms, p99 40 ms), seeded from the world's seed (`drivelab.sim.variance.lab_delay`).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from drivelab.sim.backend import SimBackend, VirtualClock
 from drivelab.sim.config import SimConfig
 from drivelab.sim.events import InfractionEvent, LapEvent, SimEvent
 from drivelab.sim.teacher import SpeedPlan, Teacher
+from drivelab.sim.variance import lab_delay
 from drivelab.sim.world import Simulator
 
 SECONDS_PER_LAP_LIMIT = 120.0  # a run gives up after this much sim time per lap asked for
@@ -79,8 +82,9 @@ def drive_laps(
     """Drive `laps` laps with the teacher in virtual time; `sample_every` > 0 samples the pose every n."""
     if laps < 1:
         raise ValueError(f"laps must be >= 1, got {laps}")
-    delay = delay or DelayConfig(compute="nominal")
-    sim = Simulator(config or SimConfig())
+    config = config or SimConfig()
+    delay = lab_delay(delay or DelayConfig(compute="nominal"), config)
+    sim = Simulator(config)
     backend = SimBackend(sim)
     clock = VirtualClock(sim)
     latency = (delay.nominal_compute_s if delay.compute == "nominal" else 0.0) + delay.artificial_delay_s
@@ -97,7 +101,7 @@ def drive_laps(
         for event in sim.drain_events():
             if isinstance(event, LapEvent):
                 laps_seen.append(event)
-            else:
+            elif isinstance(event, InfractionEvent):  # not the turn (near-miss) events
                 hits.append(event)
             if on_event is not None:
                 on_event(event)
@@ -116,7 +120,7 @@ def drive_laps(
     for event in sim.drain_events():
         if isinstance(event, LapEvent):
             laps_seen.append(event)
-        else:
+        elif isinstance(event, InfractionEvent):
             hits.append(event)
     backend.close()
     return DriveResult(

@@ -1,16 +1,22 @@
 """The expert teacher: pure pursuit on ground truth with a speed-dependent look-ahead, at a target speed.
 
-Speed: a constant target, or a curvature profile (corner speed sqrt(a_lat / curvature), braking ahead of
-corners) capped at a maximum. Throttle: the inverse of the motor model (it knows the battery, being an expert
-with ground truth) plus a PI correction. Predictive option: before deciding, it forward-simulates the car over
-the delay its command will suffer (compute + artificial + actuator transport), applying the commands already
-on their way, and steers from the predicted pose: the paper's preemptive action. The teacher reads the
-Simulator's ground truth and is never a learned pilot's input.
+Steering: the pure-pursuit curvature turned into a wheel angle by the car's steady-state inverse
+(`CarParams.steady_steer`: delta = atan(L*kappa) + the tyres' slip difference at the lateral acceleration
+v^2*kappa, the understeer the parameters imply). Speed: a constant target, or a curvature profile (corner
+speed sqrt(a_lat / curvature), braking ahead of corners) capped at a maximum; with `LabVariance.pace` on, the
+target wanders around the plan's as a seeded slow random process (`PaceWander`: a human operator, or a model
+at a hand-set throttle, does not hold a speed exactly). Throttle: the inverse of the motor model (it knows the
+battery, being an expert with ground truth) plus a PI correction. Predictive option: before deciding, it
+forward-simulates the car (the same physics, noise-free) over the delay its command will suffer (compute +
+artificial + actuator transport), applying the commands already on their way, and steers from the predicted
+pose: the paper's preemptive action. The teacher reads the Simulator's ground truth and is never a learned
+pilot's input.
 """
 
 from __future__ import annotations
 
 import math
+import random
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -28,7 +34,7 @@ class SpeedPlan:
 
     speed: float
     profile: bool = False
-    lat_accel: float = 5.2  # m/s^2 allowed in corners by the profile (mu*g = 7.8: a margin for errors)
+    lat_accel: float = 5.2  # m/s^2 allowed in corners by the profile (the tyres' mu*g = 8.8: a margin)
     brake_accel: float = 2.5  # m/s^2 of planned braking ahead of a corner
 
     def __post_init__(self) -> None:
@@ -36,12 +42,56 @@ class SpeedPlan:
             raise SimConfigError(f"target speed must be within [0.05, 6] m/s, got {self.speed!r}")
 
 
-# The paper's three regimes (lap times 24.25, 14.85 and 8.33 s on its 17 m track).
+# The paper's three regimes. Calibrated: each speed is set so that the teacher's mean flying lap on tartu17
+# (default car, no lab variance, 24 ms nominal compute) matches the paper's mean lap time, 24.25, 14.85 and
+# 8.33 s; the expert's corner budget a_lat is a plan, well inside the tyres' mu*g (8.8 m/s^2).
 REGIMES: dict[str, SpeedPlan] = {
-    "slow": SpeedPlan(0.70),
-    "fast": SpeedPlan(1.14),
-    "expert": SpeedPlan(2.2, profile=True, lat_accel=4.25),
+    "slow": SpeedPlan(0.682),  # calibrated: 24.24 s (the paper 24.25 s)
+    "fast": SpeedPlan(1.115),  # calibrated: 14.85 s (14.85 s)
+    # the prototype's 2.2 m/s cap; a_lat calibrated: 8.34 s (8.33 s)
+    "expert": SpeedPlan(2.2, profile=True, lat_accel=4.0),
 }
+
+
+class PaceWander:
+    """The operator's pace: a seeded Ornstein-Uhlenbeck factor on the target speed, a function of sim time.
+
+    What it models: a human, or a model at a hand-set throttle, does not hold a speed exactly; the paper's
+    operator tweaked the throttle as laps came in slow or fast (its lap times: slow 24.25 +- 1.9 s, fast
+    14.85 +- 0.8 s, expert 8.33 +- 0.41 s, i.e. 5-8 % sd). Calibrated: sd 6.5 % with a 10 s correlation time
+    gives a lap-time sd of ~5-6 % at each regime (docs/sim.md; test_sim_teacher). The process lives on a fixed
+    0.1 s grid, linearly interpolated, so its value at a time depends only on the seed and that time, not on
+    how often the teacher decides (values more than KEEP grid points before the latest one asked for are
+    dropped: asking for such a time again reads the oldest kept value).
+    """
+
+    GRID_S = 0.1
+    KEEP = 36_000  # one hour of sim time
+
+    def __init__(self, seed: int, sd: float = 0.065, tau_s: float = 10.0) -> None:
+        if not (0.0 <= sd <= 0.3 and tau_s > 0.0):
+            raise SimConfigError(f"pace wander sd must be within [0, 0.3] and tau > 0, got {sd!r}, {tau_s!r}")
+        self.sd, self.tau_s = sd, tau_s
+        self._rng = random.Random(f"pace-{seed}")
+        self._a = math.exp(-self.GRID_S / tau_s)
+        self._b = sd * math.sqrt(1.0 - self._a * self._a)
+        self._values = [sd * self._rng.gauss(0.0, 1.0)]  # stationary from the start
+        self._base = 0  # grid index of _values[0]
+
+    def factor(self, t: float) -> float:
+        """Multiplier on the target speed at sim time t (>= 0), clamped to [0.7, 1.3]."""
+        u = max(t / self.GRID_S, float(self._base))
+        i = int(u)
+        values = self._values
+        while self._base + len(values) < i + 2:
+            values.append(self._a * values[-1] + self._b * self._rng.gauss(0.0, 1.0))
+        if len(values) > 2 * self.KEEP:
+            drop = len(values) - self.KEEP
+            del values[:drop]
+            self._base += drop
+        j = i - self._base
+        e = values[j] + (u - i) * (values[j + 1] - values[j])
+        return min(1.3, max(0.7, 1.0 + e))
 
 
 def parse_speed(text: str) -> SpeedPlan:
@@ -80,7 +130,9 @@ class Teacher:
         self.name = name
         p = sim.params
         self._p = p
+        # The forward model: the same physics at 100 Hz (stable and converged at that step), noise-free.
         self._scratch = CarPhysics(replace(p, dt=0.01, servo_jitter=0.0))
+        self._pace = PaceWander(sim.config.seed) if sim.config.variance.pace else None
         # (expected apply time, command) of the commands it sent: only the predictive option needs them
         self._sent: deque[tuple[float, Command]] = deque(maxlen=512)
         self._integral = 0.0
@@ -138,27 +190,34 @@ class Teacher:
         return v
 
     def target_speed(self, progress: float, speed: float) -> float:
-        """Target speed (m/s) at a progress along the track, previewing the motor lag at the current speed."""
+        """Target speed (m/s) at a progress along the track, previewing the motor lag at the current speed.
+
+        The plan's; times the operator's pace (`PaceWander`) at the sim's time when `LabVariance.pace` is on.
+        """
+        pace = 1.0 if self._pace is None else self._pace.factor(self.sim.time)
         if self._profile is None:
-            return self.plan.speed
+            return self.plan.speed * pace
         track = self.sim.track
         s = progress + 0.35 * max(speed, 0.0) * self._p.motor_tau + 0.1
-        return float(self._profile[int((s % track.length) / track.step) % len(self._profile)])
+        return pace * float(self._profile[int((s % track.length) / track.step) % len(self._profile)])
 
     def __call__(self, obs: Observation) -> Command:
-        cmd = self._decide(obs.capture_time, record=True)
+        cmd = self._decide(record=True)
         return cmd
 
     def label(self, obs: Observation) -> float:
         """The steering the teacher would command for this frame, without counting it as sent."""
-        return self._decide(obs.capture_time, record=False).steering
+        return self._decide(record=False).steering
 
-    def _decide(self, capture_time: float, record: bool) -> Command:
+    def _decide(self, record: bool) -> Command:
         sim, p = self.sim, self._p
         car = sim.car
         x, y, yaw, v = car.x, car.y, car.yaw, car.v
+        # It decides from the state now (ground truth), not from the frame's capture instant: the frame's age
+        # is behind it, so its command's delay runs from now (sim time, whichever clock the frames are on).
+        now = sim.physics_time
         if self.predictive:
-            x, y, yaw, v = self._predict(capture_time)
+            x, y, yaw, v = self._predict(now)
         track = sim.track
         s, _, _ = track.locate(x, y)
         ld = self.lookahead + self.lookahead_gain * abs(v)
@@ -166,27 +225,30 @@ class Teacher:
         dx, dy = tx - x, ty - y
         local_y = -math.sin(yaw) * dx + math.cos(yaw) * dy
         kappa = 2.0 * local_y / max(dx * dx + dy * dy, 1e-6)
-        delta = math.atan(kappa * p.wheelbase * (1.0 + p.understeer_gradient * v * v))
+        delta = p.steady_steer(kappa, v * v * kappa)  # the steady-state inverse of the dynamic model
         steering = max(-1.0, min(1.0, delta / p.max_steer))
         if self.fixed_throttle is not None:
             throttle = self.fixed_throttle
         else:
-            throttle = self._throttle(self.target_speed(sim.progress, car.v), car.v, record)
+            throttle = self._throttle(self.target_speed(sim.progress, car.v), car.v, car.delta, record)
         cmd = Command(steering, throttle)
         if record and self.predictive:
-            self._sent.append((capture_time + self.latency_s, cmd))
+            self._sent.append((now + self.latency_s, cmd))
         return cmd
 
-    def _throttle(self, target: float, v: float, record: bool) -> float:
+    def _throttle(self, target: float, v: float, delta: float, record: bool) -> float:
         p = self._p
         err = target - v
         if err < -0.25:  # well above target: brake proportionally
             return max(-1.0, 2.0 * err)
         ue_guess = 0.3
         scale = self.sim.car.speed_scale(ue_guess)
-        ue = (target + p.motor_tau * (p.rolling_decel + p.aero_drag * target * target)) / (
-            p.free_speed * scale
-        )
+        # Steady state: the motor's pull (free speed - v) / tau balances rolling, air and the front tyre's
+        # induced drag in a turn (its lateral force m*a_y*lr/L tilted by the wheel angle).
+        a_lat = target * target * math.tan(delta) / p.wheelbase
+        induced = abs(a_lat * delta) * p.cg_to_rear / p.wheelbase
+        resist = p.rolling_decel + p.aero_drag * target * target + induced
+        ue = (target + p.motor_tau * resist) / (p.free_speed * scale)
         integral = self._integral
         if abs(err) < 0.2:  # conditional integration: no wind-up while accelerating from rest
             integral = min(0.15, max(-0.15, integral + 0.02 * err))
@@ -195,16 +257,16 @@ class Teacher:
         ue = ue + min(0.12, max(-0.12, 0.35 * err)) + integral  # a bounded P term: no overshoot from rest
         return max(0.0, min(1.0, p.esc_deadband + ue * (1.0 - p.esc_deadband)))
 
-    def _predict(self, capture_time: float) -> tuple[float, float, float, float]:
-        """Pose and speed when a command decided now reaches the actuators, after the commands in flight."""
+    def _predict(self, start: float) -> tuple[float, float, float, float]:
+        """Pose and speed when a command decided now (sim time `start`) reaches the actuators, after the
+        commands in flight: those in the world's transport delay and those sent but not applied yet."""
         sim, sc = self.sim, self._scratch
         act = self._p.actuator_delay
-        start = sim.physics_time
-        arrive = capture_time + self.latency_s + act
+        arrive = start + self.latency_s + act
         while self._sent and self._sent[0][0] + act < start - 1e-9:
             self._sent.popleft()
         timeline = [(due, c) for due, c in sim.pending()]
-        timeline += [(t + act, c) for t, c in self._sent if t > capture_time + 1e-9]
+        timeline += [(t + act, c) for t, c in self._sent if t > start + 1e-9]
         timeline.sort(key=lambda item: item[0])
         sc.copy_state_from(sim.car)
         current = sim.actuator

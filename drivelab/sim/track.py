@@ -2,7 +2,7 @@
 lookup.
 
 A track is a closed centreline driven counter-clockwise, starting at the start/finish line (s = 0). Its spec
-is a dict, or a JSON file read by trackfile.py (schema in docs/sim.md):
+is a dict, or a JSON file read by trackfile.py (schema in docs/tracks.md):
 
     {"name": "tartu17", "width": 0.75, "room_margin": 1.0,
      "segments": [{"type": "straight", "length": 1.8}, {"type": "arc", "radius": 0.9, "angle_deg": 90}, ...]}
@@ -25,6 +25,10 @@ from drivelab.sim.errors import TrackError
 SAMPLE_STEP = 0.01  # m between centreline samples
 GRID_RES = 0.01  # m per cell of the nearest-point lookup grid
 CLOSURE_TOLERANCE = 0.02  # m; and 0.5 degree of heading
+# Lab-sized tracks only: the lookup grid, the floor texture and the friction grid cover the room at 1-2 cm, so
+# memory grows with its area (a 33 x 23 m room took 1.4 GB), and the overlap check with the length squared.
+MAX_LENGTH_M = 100.0  # centreline
+MAX_ROOM_SIDE_M = 20.0  # each side of the room (the track's extent plus its half width and room margin)
 
 
 @dataclass(frozen=True)
@@ -99,7 +103,19 @@ class Track:
                 )
         self.name, self.width, self.segments = name, float(width), list(segments)
         self.length = float(sum(seg.length for seg in segments))
+        if self.length > MAX_LENGTH_M:
+            raise TrackError(
+                f"{where}: the centreline is {self.length:.1f} m long; a lab-sized track is at most "
+                f"{MAX_LENGTH_M:g} m"
+            )
         self._sample(where)
+        pad = width / 2 + room_margin
+        sides = (float(np.ptp(self.x)) + 2 * pad, float(np.ptp(self.y)) + 2 * pad)
+        if max(sides) > MAX_ROOM_SIDE_M:
+            raise TrackError(
+                f"{where}: its room would be {sides[0]:.1f} x {sides[1]:.1f} m; a lab-sized track's room is "
+                f"at most {MAX_ROOM_SIDE_M:g} m a side"
+            )
         self._check_overlap(where)
         self.tape = tape or StartTape()
         if not 0.0 <= self.tape.progress < self.length:
@@ -144,8 +160,9 @@ class Track:
         turn = math.degrees(ph)
         if closure > CLOSURE_TOLERANCE or abs(turn - 360.0) > 0.5:
             raise TrackError(
-                f"{where}: centreline does not close: ends {closure:.3f} m from the start with total turning "
-                f"{turn:.1f} deg (needs < {CLOSURE_TOLERANCE} m and +360 deg, i.e. counter-clockwise)"
+                f"{where}: centreline does not close: ends {closure:.3f} m from the start (x {px:+.3f} m "
+                f"along the start heading, y {py:+.3f} m to its left) with total turning {turn:.1f} deg "
+                f"(needs < {CLOSURE_TOLERANCE} m and +360 deg, i.e. counter-clockwise; docs/tracks.md)"
             )
         self.s, self.x, self.y = s, x, y
         self.heading = np.mod(h + math.pi, 2 * math.pi) - math.pi
@@ -183,7 +200,8 @@ class Track:
         gx = np.round((self.x - r.xmin) / GRID_RES).astype(np.int64)
         gy = np.round((self.y - r.ymin) / GRID_RES).astype(np.int64)
         src[gy, gx] = 0
-        _, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        _, raw = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        labels = np.asarray(raw, np.int32)  # (grid_h, grid_w) label of the nearest zero pixel
         lut = np.zeros(int(labels.max()) + 1, np.int32)
         lut[labels[gy, gx]] = np.arange(len(gx), dtype=np.int32)
         self._nearest = lut[labels]  # (grid_h, grid_w) index of the nearest centreline sample

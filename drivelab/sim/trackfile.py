@@ -110,7 +110,7 @@ def track_from_spec(spec: Any, where: str = "track spec") -> Track:
 
 
 def load_track_file(path: str | Path) -> Track:
-    """Load a track JSON file (schema in docs/sim.md); errors name the file and the field."""
+    """Load a track JSON file (schema in docs/tracks.md); errors name the file and the field."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")

@@ -6,10 +6,16 @@ InfractionEvent is recorded and the car is put back on the centreline at the nea
 track, at rest, and held there for the penalty time (the paper's procedure). Every forward crossing of the
 start/finish line records a LapEvent. `truth()` is ground truth for the teacher, events and tests: never for
 learned pilots, which only see `render()`'s frames.
+
+A real lab's variance (`SimConfig.variance`, drivelab/sim/variance.py) is drawn at construction into
+`Simulator.lab`: the car is put down off the line by the drawn start offset, `params` is `config.car` with the
+drawn servo trim, backlash and start charge, and the floor's friction patches scale the tyres' grip at each
+physics step. Resets (a wall hit's penalty, the operator's) put the car exactly on the centreline.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -18,12 +24,15 @@ from typing import Any
 import numpy as np
 
 from drivelab.core.types import STOP, Command
+from drivelab.sim.camera import CameraClock, CaptureLog
 from drivelab.sim.config import SimConfig
 from drivelab.sim.events import InfractionEvent, LapEvent, SimEvent
+from drivelab.sim.margins import MarginMonitor
 from drivelab.sim.physics import CarPhysics
 from drivelab.sim.render import Renderer
 from drivelab.sim.track import Track
 from drivelab.sim.tracks import get_track
+from drivelab.sim.variance import LabDraw, draw_lab
 
 
 @dataclass(frozen=True)
@@ -59,12 +68,17 @@ class Simulator:
     def __init__(self, config: SimConfig | None = None, *, track: Track | None = None) -> None:
         self.config = cfg = config or SimConfig()
         self.track = track if track is not None else get_track(cfg.track)
-        self.params = cfg.car
-        self.car = CarPhysics(cfg.car, seed=cfg.seed)
-        self._frame_rng = np.random.default_rng([cfg.seed, 99])
+        self.lab: LabDraw = draw_lab(cfg, self.track.room)  # the lab's variance drawn for this world
+        self.params = self.lab.car(cfg.car)  # the car as drawn (config.car is the nominal one)
+        self.car = CarPhysics(self.params, seed=cfg.seed)
+        friction = self.lab.friction
+        # the floor's grip reaches the tyres where the physics takes a grip multiplier
+        takes_mu = "mu_scale" in inspect.signature(CarPhysics.step).parameters
+        self._mu_at = friction.mu_scale if friction is not None and takes_mu else None
+        self._now_frames = 0  # frames rendered "now" (render()), for their sensor noise
         self._renderer: Renderer | None = None
         self.time = 0.0  # s, sim time (what the virtual clock reads)
-        self._phys_time = 0.0  # s, time of the physics state (a multiple of dt)
+        self._phys_time = 0.0  # s, time of the physics state (equals `time` after step_to)
         self._queue: deque[tuple[float, Command]] = deque()  # (due time, command) in transport delay
         self.actuator = STOP  # the command at the servo/ESC now
         self._events: list[SimEvent] = []
@@ -76,14 +90,26 @@ class Simulator:
         self._yaw_rate = 0.0
         self._held_until = -1.0
         self.frame_seq: int | None = None  # the last camera frame's seq, stamped on events
-        x, y, h = self.track.pose_at(cfg.start_progress)
+        start = self.lab.start
+        along = start.along_m if start is not None else 0.0
+        x, y, h = self.track.pose_at(cfg.start_progress + along)
+        if start is not None:  # put down by hand: off the centreline and turned a little
+            x, y = x - start.across_m * math.sin(h), y + start.across_m * math.cos(h)
+            h = math.remainder(h + math.radians(start.yaw_deg), 2 * math.pi)
         self.car.place(x, y, h)
         self._progress, self._lateral, self._track_heading = self.track.locate(x, y)
-        # Progress since the line: the first lap event comes at the first crossing, wherever the car starts.
-        self._odometer = cfg.start_progress % self.track.length
+        # Progress since the line: the first lap event comes at the first crossing, wherever the car starts;
+        # a car put down a few cm behind the line drives a whole out lap, one just past it too.
+        self._odometer = cfg.start_progress % self.track.length + along
+        if self._odometer >= self.track.length:
+            self._odometer -= self.track.length
         half_w, half_l = cfg.car.body_width / 2, cfg.car.body_length / 2
         self._half_body = (half_w, half_l)
         self._edge = self.track.width / 2
+        self._margins = MarginMonitor(self.track)  # per-turn excursions and wall margins (TurnEvent)
+        # the free-running camera: the car's state at each capture instant (drivelab/sim/camera.py)
+        car = self.car
+        self.captures = CaptureLog(CameraClock.draw(cfg.camera, cfg.seed), (car.x, car.y, car.yaw))
 
     # --- control --------------------------------------------------------------------------------------------
     def actuate(self, command: Command) -> Command:
@@ -121,31 +147,56 @@ class Simulator:
 
     # --- time -----------------------------------------------------------------------------------------------
     def step_to(self, t: float) -> None:
-        """Advance the physics in fixed steps up to sim time t (no-op when t is not ahead)."""
+        """Advance the physics up to sim time t (no-op when t is not ahead).
+
+        Steps are `CarParams.dt` long, shortened where a command reaches the actuators or t comes first, so
+        a command acts from its due time exactly and the state is that of time t: a grid-only update would
+        add up to one step of delay, and make results depend on the step size (tested at 5 and 1 ms)."""
         if not t > self.time:  # also refuses NaN
             return
         dt = self.params.dt
         car = self.car
         queue = self._queue
-        while self._phys_time + dt <= t + 1e-9:
+        mu_at = self._mu_at
+        captures = self.captures
+        while self._phys_time < t - 1e-9:
             now = self._phys_time
             while queue and queue[0][0] <= now + 1e-9:
                 self.actuator = queue.popleft()[1]
-            if now < self._held_until:
-                self._phys_time = now + dt
+            end = min(now + dt, t)
+            if queue and queue[0][0] < end - 1e-9:
+                end = queue[0][0]  # the next command is due within this step: end the step there
+            if now < self._held_until < end - 1e-9:
+                end = self._held_until  # the penalty hold ends within this step
+            h = end - now
+            before = self._camera_state() if captures.due(end) else None  # a capture in this step
+            if now < self._held_until - 1e-9:
+                self._phys_time = end
+                if before is not None:
+                    captures.record(now, h, before, before, False)
                 continue
-            yaw0 = car.yaw
-            car.step(self.actuator.steering, self.actuator.throttle)
-            self._phys_time = now + dt
-            self._yaw_rate = math.remainder(car.yaw - yaw0, 2 * math.pi) / dt
-            self._after_step(now + dt)
+            hits = self.infractions
+            if mu_at is None:
+                car.step(self.actuator.steering, self.actuator.throttle, dt=h)
+            else:
+                car.step(self.actuator.steering, self.actuator.throttle, mu_scale=mu_at(car.x, car.y), dt=h)
+            self._phys_time = end
+            self._yaw_rate = car.yaw_rate  # the dynamic model's state, not a difference of yaws
+            self._after_step(end, h)
+            if before is not None:
+                captures.record(now, h, before, self._camera_state(), self.infractions != hits)
         self.time = t
+
+    def _camera_state(self) -> tuple[float, float, float, float, float]:
+        """What a camera capture records: x, y, yaw, speed, yaw rate."""
+        car = self.car
+        return (car.x, car.y, car.yaw, car.v, self._yaw_rate)
 
     def step(self, seconds: float) -> None:
         """Advance sim time by `seconds`."""
         self.step_to(self.time + seconds)
 
-    def _after_step(self, t: float) -> None:
+    def _after_step(self, t: float, h: float) -> None:
         car = self.car
         prev = self._progress
         s, lat, th = self.track.locate(car.x, car.y)
@@ -156,7 +207,7 @@ class Simulator:
         target = (self._laps_done + 1) * length
         if self._odometer >= target:  # also after a reset that moved the car over the line
             frac = min(1.0, max(0.0, (target - odo_prev) / max(self._odometer - odo_prev, 1e-12)))
-            t_cross = t - self.params.dt * (1.0 - frac)
+            t_cross = t - h * (1.0 - frac)
             self._laps_done += 1
             self._events.append(
                 LapEvent(
@@ -174,6 +225,8 @@ class Simulator:
         rel = car.yaw - th
         half_w, half_l = self._half_body
         reach = half_w * abs(math.cos(rel)) + half_l * abs(math.sin(rel))
+        if (turn := self._margins.step(t, self._odometer, lat, reach, self.frame_seq)) is not None:
+            self._events.append(turn)
         if abs(lat) + reach > self._edge:
             self._wall_hit(t, s, lat)
 
@@ -196,7 +249,7 @@ class Simulator:
 
     @property
     def physics_time(self) -> float:
-        """Sim time of the physics state (a multiple of the physics step, at most `time`)."""
+        """Sim time of the physics state (`time` once stepped there; only a held car skips steps)."""
         return self._phys_time
 
     @property
@@ -208,13 +261,17 @@ class Simulator:
     @property
     def renderer(self) -> Renderer:
         if self._renderer is None:
-            self._renderer = Renderer(self.track, self.config.camera, self.config.seed)
+            cfg = self.config
+            self._renderer = Renderer(self.track, cfg.camera, cfg.seed, room_lighting=cfg.variance.lighting)
         return self._renderer
 
     def render(self) -> np.ndarray:
-        """The camera frame (H, W, 3) uint8 RGB at the current physics state."""
+        """The frame (H, W, 3) uint8 RGB that a camera exposed right now would show (previews, tests).
+
+        The drive loop's frames come from the free-running camera instead: `captures`, `SimBackend.read`."""
         car = self.car
-        return self.renderer.render(car.x, car.y, car.yaw, car.v, self._yaw_rate, self.time, self._frame_rng)
+        self._now_frames -= 1  # negative frame numbers: never a capture's own noise
+        return self.renderer.render(car.x, car.y, car.yaw, car.v, self._yaw_rate, self.time, self._now_frames)
 
     def truth(self) -> Truth:
         """Ground truth now."""

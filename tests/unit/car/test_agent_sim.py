@@ -15,7 +15,7 @@ from car_agent.link import LinkConfig
 from car_agent.pilots.modes import ModePilotError
 from drivelab.core import wire
 from drivelab.core.types import Command, Observation
-from drivelab.sim import SimCar, make_sim
+from drivelab.sim import LabVariance, SimCar, SimConfig, make_sim
 from tests.unit.car.carside import FakeBackend, WireServer
 
 
@@ -110,7 +110,7 @@ def test_teacher_speed_is_validated_and_refused_where_it_cannot_apply() -> None:
         with pytest.raises(pydantic.ValidationError):
             wire.SetPilotOptions(teacher_speed_m_s=bad)
     link = LinkConfig(server="http://127.0.0.1:9", token="t")
-    expert = make_sim(speed="expert")
+    expert = make_sim(SimConfig(variance=LabVariance.none()), speed="expert")  # no pace wander around the cap
     agent = CarAgent(AgentConfig(car_id="x", backend="sim"), expert.backend, link, teacher=expert.teacher)
     agent.set_teacher_speed(1.6)  # the curvature profile is re-planned under the new cap
     assert expert.teacher.plan.profile and expert.teacher.plan.speed == 1.6

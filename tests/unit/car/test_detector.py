@@ -19,7 +19,7 @@ from car_agent.detector import (
     load_detector_config,
     main,
 )
-from drivelab.sim import CameraParams, SimBackend, SimConfig, Simulator, get_track
+from drivelab.sim import CameraParams, LabVariance, SimBackend, SimConfig, Simulator, get_track
 
 FLOOR = np.array([122.0, 117.0, 108.0], np.float32)
 TAPE = np.array([28.0, 94.0, 196.0], np.float32)
@@ -81,7 +81,11 @@ def _sim_frame(distance_m: float, *, effects: bool, lateral: float = 0.0) -> np.
     )
     track = get_track("tartu17")
     half_tape = track.tape.width / 2
-    sim = Simulator(SimConfig(start_progress=track.length - distance_m + half_tape, camera=cam))
+    # no lab variance: the car stands exactly where the test puts it (no hand-placed start offset)
+    config = SimConfig(
+        start_progress=track.length - distance_m + half_tape, camera=cam, variance=LabVariance.none()
+    )
+    sim = Simulator(config)
     if lateral:
         sim.car.place(sim.car.x, sim.car.y + lateral, sim.car.yaw)  # the start straight runs along +x
     return SimBackend(sim).read().image

@@ -38,8 +38,12 @@ def test_two_laps_of_the_teacher_make_an_ordinary_session(tmp_path: Path) -> Non
     np.testing.assert_array_equal(t["label"], t["steering"])
     np.testing.assert_array_equal(t["pilot_steering"], t["steering"])
     np.testing.assert_array_equal(t["seq"], np.arange(1, len(t["seq"]) + 1))
-    np.testing.assert_allclose(np.diff(t["capture_time"]), 0.05, atol=1e-6)  # 20 Hz in sim time
-    np.testing.assert_allclose(t["latency_ms"], 24.0, atol=1e-6)  # the nominal compute time, no delay
+    np.testing.assert_allclose(np.diff(t["capture_time"]), 0.05, rtol=1e-3)  # 20 Hz on the camera's clock
+    # no delay: the latency is the frame's age (recorded per frame) plus the compute time, drawn per frame
+    # with the paper's spread (mean 24 ms)
+    assert np.all((t["frame_age_ms"] >= 0.0) & (t["frame_age_ms"] <= 70.0))
+    compute = t["latency_ms"] - t["frame_age_ms"]
+    assert abs(float(np.mean(compute)) - 24.0) < 1.5 and float(np.std(compute)) > 2.0
     assert np.all(np.isfinite(t["speed"])) and np.all(t["battery_v"] > 6.0)
     assert np.all(np.isfinite(t["pose_x"])) and t["speed"].max() > 1.5
     np.testing.assert_allclose(t["wall_time"] - t["capture_time"], meta.created_at, atol=1e-3)
@@ -59,6 +63,10 @@ def test_two_laps_of_the_teacher_make_an_ordinary_session(tmp_path: Path) -> Non
     assert meta.teacher_speed_m_s == pytest.approx(2.2) and meta.pipelined is False
     assert (meta.name, meta.tags, meta.speed_label) == ("two fast laps", ("fast", "unit"), "fast")
     assert meta.provenance["settings"] == {"flag": 1} and meta.throttle is None
+    lab = meta.provenance["lab"]  # the lab's variance: the switches and what this world drew
+    assert (lab["variance"], lab["seed"]) == ("all", 0)
+    assert abs(lab["start_pose"]["across_m"]) <= 0.03 and 0.5 <= lab["servo"]["backlash_deg"] <= 2.0
+    assert lab["friction"]["patches"] and lab["compute"]["seed"] > 0
     out = result.to_dict()
     assert out["frames"] == result.frames and out["laps"] == 2 and out["frames_per_s"] > 0
     assert out["realtime_factor"] == pytest.approx(result.sim_time_s / result.wall_time_s, rel=0.01)

@@ -26,6 +26,7 @@ def test_the_command_records_a_session_with_progress_and_a_summary(tmp_path: Pat
     argv = [sys.executable, "-m", "drivelab", "sim", "record", "--laps", "1", "--speed", "expert"]
     argv += ["--data-dir", str(tmp_path / "data"), "--session-id", "cli-1", "--tag", "fast"]
     argv += ["--speed-label", "fast", "--name", "one lap", "--progress-jsonl", str(progress), "--json"]
+    argv += ["--variance", "servo,battery"]
     out = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
@@ -37,6 +38,9 @@ def test_the_command_records_a_session_with_progress_and_a_summary(tmp_path: Pat
         assert [e.lap for e in r.events() if e.kind == EventKind.LAP] == [1]
         assert (r.meta.tags, r.meta.speed_label, r.meta.name) == (("fast",), "fast", "one lap")
         assert r.meta.provenance["settings"]["speed"] == "expert"
+        assert r.meta.provenance["settings"]["variance"] == "servo,battery"  # the flag, and what it drew:
+        lab = r.meta.provenance["lab"]
+        assert lab["variance"] == "servo,battery" and lab["servo"] and lab["battery"] and not lab["friction"]
     # the progress file is what the server's record job reads
     state = read_record_progress(progress)
     assert state.progress.phase == "finished" and state.progress.frames == summary["frames"]

@@ -1,9 +1,9 @@
 """The headless executor (drivelab.sim.run): results equal the recorded session's events, determinism, the
 lap-time law, the safety stop, the search finding a measured limit, and errors.
 
-A measured fact the search test relies on (tartu17, seed 0, nominal 24 ms compute, no delay): the teacher
-steering at constant throttle drives clean flying laps at 0.5, 0.6 and 0.7 (9.57, 7.80, 6.75 s) and hits
-walls at 0.8 (two in its out lap, four in three laps): its fastest safe throttle in steps of 0.1 is 0.7.
+A measured fact the search test relies on (tartu17, seed 0, nominal 24 ms compute, no delay, no lab
+variance): the teacher steering at constant throttle drives clean flying laps at 0.5, 0.6 and 0.7 (9.47,
+8.02, 7.21 s) and hits walls at 0.8 (two in three laps): its fastest safe throttle in steps of 0.1 is 0.7.
 """
 
 from __future__ import annotations
@@ -105,8 +105,21 @@ def test_same_spec_and_seed_same_result(tmp_path: Path) -> None:
     assert [x.lap_time_s for x in other.laps] != [x.lap_time_s for x in a.laps]
 
 
+def test_the_specs_variance_switches_the_world(tmp_path: Path) -> None:
+    assert teacher_spec().variance == "all" and teacher_spec(variance=" Servo, PACE").variance == "servo,pace"
+    with pytest.raises(ValueError, match="variance must be all, none or"):
+        teacher_spec(variance="servo,rain")
+    search = SearchSpec(pilot=TeacherPilot(), variable="throttle", start=0.5, step=0.1, variance="none")
+    assert search.run_spec(0.6, 2).variance == "none"  # every step of a search drives the same lab
+    quiet = run_headless(teacher_spec(variance="none", laps=1), tmp_path / "a")
+    meta = read_meta(tmp_path / "a" / quiet.session_id)
+    assert meta.provenance["lab"]["variance"] == "none" and meta.provenance["lab"]["start_pose"] is None
+    assert quiet.spec.variance == "none"
+
+
 def test_lap_time_target_is_held_with_the_tuners_law(tmp_path: Path) -> None:
-    spec = teacher_spec(speed={"kind": "lap_time", "target_s": 11.0, "start": 1.3}, laps=5)
+    # no lab variance: the operator's wandering pace would hide the law's lap-by-lap steps
+    spec = teacher_spec(speed={"kind": "lap_time", "target_s": 11.0, "start": 1.3}, laps=5, variance="none")
     result = run_headless(spec, tmp_path)
     speeds = result.teacher_speed_per_lap
     assert speeds is not None and result.throttle_per_lap is None
@@ -139,7 +152,9 @@ def test_max_infractions_stops_a_crashing_model(tmp_path: Path) -> None:
 
 
 def test_search_finds_the_teachers_measured_throttle_limit(tmp_path: Path) -> None:
-    spec = SearchSpec(pilot=TeacherPilot(), variable="throttle", start=0.5, step=0.1, final_laps=2)
+    spec = SearchSpec(
+        pilot=TeacherPilot(), variable="throttle", start=0.5, step=0.1, final_laps=2, variance="none"
+    )
     result = fastest_safe_lap(spec, lambda s: run_headless(s, tmp_path))
     assert [(s.value, s.verdict) for s in result.steps] == [
         (0.5, "clean"),
@@ -148,7 +163,7 @@ def test_search_finds_the_teachers_measured_throttle_limit(tmp_path: Path) -> No
         (0.8, "regular"),
     ]
     assert result.chosen_value == 0.7 and result.final is not None and result.final.infractions == 0
-    assert result.fastest_safe_lap_s == pytest.approx(6.76, abs=0.02)
+    assert result.fastest_safe_lap_s == pytest.approx(7.21, abs=0.02)  # run.THROTTLE_LAP_TIMES at 0.7
 
 
 def test_search_of_a_pilot_that_never_laps_clean_is_infinity(tmp_path: Path) -> None:

@@ -51,6 +51,7 @@ def test_run_spec_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
         (["run", "--throttle", "0.4", "--model", "/no/such/model"], "no such artifact"),
         (["run", "--throttle", "0.4", "--track", "moon"], "unknown track 'moon'"),
         (["run", "--throttle", "0.4", "--compute-ms", "fast"], "'measured'"),
+        (["run", "--throttle", "0.4", "--variance", "rain"], "variance must be all, none or"),
         (["search", "--variable", "throttle"], "give --start, --step"),
         (
             ["search", "--variable", "throttle", "--start", "0.5", "--step", "0.1", "--limit", "0.2"],
@@ -71,6 +72,29 @@ def test_spec_file_with_spec_flags_is_refused(tmp_path: Path, capsys: pytest.Cap
     path.write_text("{}")
     assert main(["run", "--spec", str(path), "--laps", "3", "--sessions-dir", str(tmp_path)]) == 2
     assert "drop --laps" in capsys.readouterr().err
+    assert main(["run", "--spec", str(path), "--variance", "none", "--sessions-dir", str(tmp_path)]) == 2
+    assert "drop --variance" in capsys.readouterr().err
+
+
+def test_run_variance_flag_reaches_the_spec_and_the_world(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [
+        "run",
+        "--teacher-speed",
+        "2.0",
+        "--laps",
+        "1",
+        "--variance",
+        "pace, compute",
+        "--json",
+        "--quiet",
+    ]
+    assert main([*argv, "--sessions-dir", str(tmp_path)]) == 0
+    result = RunResult.model_validate_json(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result.spec.variance == "compute,pace"  # the canonical text
+    meta = SessionReader(tmp_path / result.session_id).meta
+    assert meta.provenance["lab"]["variance"] == "compute,pace" and meta.provenance["lab"]["servo"] is None
 
 
 def test_search_prints_steps_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from drivelab.core.types import STOP, Command, Observation
 from drivelab.sim import SimBackend, SimClosedError, SimConfig, Simulator, VirtualClock, make_sim
 from drivelab.sim.backend import sim_event_to_event
 from drivelab.sim.events import LapEvent
+from drivelab.sim.physics import CarPhysics
 
 NO_EFFECTS = SimConfig().with_effects(False)
 
@@ -45,52 +47,67 @@ def test_virtual_clock_steps_the_physics() -> None:
     ("delay_ms", "hz"), [(0, 20.0), (26, 20.0), (50, 1 / 0.074), (100, 1 / 0.124), (200, 1 / 0.224)]
 )
 def test_one_frame_at_a_time_decision_rate_falls_with_delay(delay_ms: float, hz: float) -> None:
-    """Donkey's loop: the next frame is taken when the pilot is free: 1 / max(50 ms, 24 ms + delay)."""
+    """Donkey's loop: the next frame is taken when the pilot is free: 1 / max(50 ms, 24 ms + delay).
+
+    Capture -> actuation is the frame's age (the camera runs free) plus compute plus the artificial delay."""
     car = make_sim(NO_EFFECTS)
     delay = DelayConfig(artificial_delay_s=delay_ms / 1000, compute="nominal")
-    stats = DriveLoop(car.backend, _constant(Command(0.0, 0.0)), car.clock, delay=delay).run(until=6.0)
-    summary = stats.summary()
+    records: list[StepRecord] = []
+    loop = DriveLoop(
+        car.backend, _constant(Command(0.0, 0.0)), car.clock, delay=delay, sinks=[records.append]
+    )
+    summary = loop.run(until=6.0).summary()
     assert summary["decision_hz"] == pytest.approx(hz, rel=0.03)
-    assert summary["latency_ms_p50"] == pytest.approx(24.0 + delay_ms, abs=1e-6)
+    lag, period = car.sim.captures.clock.lag, car.sim.captures.clock.period
+    for r in records:
+        assert r.latency_s - r.frame_age_s == pytest.approx(0.024 + delay_ms / 1000, abs=1e-9)
+        assert lag - 1e-9 <= r.frame_age_s <= lag + period + 1e-9
 
 
 def test_pipelined_keeps_20_hz_and_only_latency_grows() -> None:
     car = make_sim(NO_EFFECTS)
     delay = DelayConfig(artificial_delay_s=0.2, compute="nominal", pipelined=True)
-    summary = DriveLoop(car.backend, _constant(STOP), car.clock, delay=delay).run(until=6.0).summary()
+    records: list[StepRecord] = []
+    loop = DriveLoop(car.backend, _constant(STOP), car.clock, delay=delay, sinks=[records.append])
+    summary = loop.run(until=6.0).summary()
     assert summary["decision_hz"] == pytest.approx(20.0, rel=0.05)
-    assert summary["latency_ms_p50"] == pytest.approx(224.0, abs=1e-6)
+    clock = car.sim.captures.clock
+    assert all(r.latency_s - r.frame_age_s == pytest.approx(0.224, abs=1e-9) for r in records)
+    assert all(clock.lag - 1e-9 <= r.frame_age_s <= clock.lag + clock.period + 1e-9 for r in records)
 
 
 def test_command_reaches_the_actuators_after_compute_delay_and_transport() -> None:
-    """A frame captured at T: its command is at the servo at T + compute + artificial + actuator delay."""
+    """A frame taken at T (captured its frame age earlier): its command is at the servo at T + compute +
+    artificial + actuator delay."""
     car = make_sim(NO_EFFECTS)
     sim = car.sim
     seen: list[tuple[float, Command]] = []
     last = [STOP]
-    step = sim.step_to
 
-    def watched_step_to(t: float) -> None:  # record when the actuator command changes, at physics resolution
-        while sim.time < t - 1e-12:
-            step(min(t, sim.physics_time + sim.params.dt))
+    class WatchedCar(CarPhysics):  # each physics step: the command it runs under
+        __slots__ = ()
+
+        def step(self, *args: Any, **kwargs: Any) -> None:
             if sim.actuator != last[0]:
                 last[0] = sim.actuator
-                seen.append((sim.physics_time - sim.params.dt, sim.actuator))  # active from that step's start
+                seen.append((sim.physics_time, sim.actuator))  # active from this step's start
+            super().step(*args, **kwargs)
 
-    sim.step_to = watched_step_to  # type: ignore[method-assign]
-    captures: list[float] = []
+    sim.car.__class__ = WatchedCar
+    taken: list[float] = []
 
     def pilot(obs: Observation) -> Command:
-        captures.append(obs.capture_time)
-        return Command(0.1 * len(captures), 0.0)
+        taken.append(sim.time)  # virtual time: when the loop took the frame
+        assert obs.capture_time < sim.time  # the newest frame, captured before
+        return Command(0.1 * len(taken), 0.0)
 
     delay = DelayConfig(artificial_delay_s=0.05, compute="nominal", nominal_compute_s=0.024)
     DriveLoop(car.backend, pilot, car.clock, delay=delay).run(max_frames=4)  # the 4th is cut by stop()
-    expected = [t + 0.024 + 0.05 + sim.params.actuator_delay for t in captures[:3]]
+    expected = [t + 0.024 + 0.05 + sim.params.actuator_delay for t in taken[:3]]
     got = [t for t, c in seen if c.steering > 0]
     assert len(got) == 3
     for want, t in zip(expected, got, strict=True):
-        assert want - 1e-9 <= t < want + sim.params.dt + 1e-9  # at the next physics step
+        assert t == pytest.approx(want, abs=1e-9)  # the world ends a step where a command is due
 
 
 def test_same_seed_same_run_through_the_loop() -> None:
@@ -128,14 +145,18 @@ def test_realtime_mode_follows_the_wall_clock() -> None:
     clock = ManualClock()
     sim = Simulator(NO_EFFECTS)
     backend = SimBackend(sim, realtime=True, clock=clock)
-    first = backend.read()
-    assert first.capture_time == 100.0
+    cam = sim.captures.clock
+    first = backend.read()  # the newest frame at 100.0 on the wall clock: captured up to a frame earlier
+    assert 100.0 - cam.period - cam.lag <= first.capture_time <= 100.0 - cam.lag
+    again = backend.read()  # read at once again: it waits, on the clock, for the next frame
+    assert again.capture_time == pytest.approx(first.capture_time + cam.period)
+    assert clock.t == pytest.approx(again.capture_time + cam.lag, abs=sim.params.dt)
     backend.apply(Command(0.0, 0.5))
-    clock.t += 0.8
+    clock.t = 100.8
     obs = backend.read()
-    assert obs.capture_time == pytest.approx(100.8)
+    assert 100.8 - cam.period - cam.lag <= obs.capture_time <= 100.8 - cam.lag
     assert sim.time == pytest.approx(0.8) and sim.car.v > 0.5
-    assert backend.to_sim_time(obs.capture_time) == pytest.approx(0.8)
+    assert backend.to_sim_time(obs.capture_time) == pytest.approx(obs.capture_time - 100.0)
     backend.stop()
     sim.actuate(Command(1.0, 0.6))  # hard left into the inside edge
     clock.t += 1.0
@@ -172,11 +193,12 @@ def test_realtime_stall_pauses_the_world_instead_of_replaying_it(caplog: pytest.
     backend.read()
     clock.t += 3600.0  # an hour asleep
     obs = backend.read()
-    assert obs.capture_time == clock.t  # still on the wall clock
-    assert sim.time < 0.01  # but the world did not run an hour of physics
+    assert clock.t - 0.1 < obs.capture_time < clock.t  # still on the wall clock
+    assert sim.time < 0.1  # but the world did not run an hour of physics
     assert "pausing the world" in caplog.text
+    before = sim.time
     sim.step_to(float("nan"))
-    assert sim.time < 0.01
+    assert sim.time == before
 
 
 def test_sim_laps_become_session_events() -> None:

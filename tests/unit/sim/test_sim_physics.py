@@ -1,4 +1,4 @@
-"""Car physics: turning circle, servo lag and slew, friction limit, throttle, battery and heat drift."""
+"""Car physics: turning circle, servo lag and slew, sliding wide, throttle, validation, battery/heat drift."""
 
 from __future__ import annotations
 
@@ -62,17 +62,25 @@ def test_throttle_response_deadband_and_brake() -> None:
     assert car.v < -0.3  # neutral, then reverse
 
 
-def test_friction_limit_makes_the_car_slide_wide() -> None:
-    car = CarPhysics(CarParams())
-    _drive(car, 0.0, 1.0, 3.0)  # ~4 m/s
+def test_beyond_the_tyres_limit_the_car_slides_wide() -> None:
+    """Full lock at 3 m/s asks for ~16 m/s^2 (kinematic); the tyres give at most mu*g, the car slides.
+
+    The first landing capped the path's curvature at mu*g/v^2; the dynamic model's tyres saturate instead
+    (the wheel-angle and friction-circle figures are in test_sim_dynamics.py)."""
+    p = CarParams(servo_jitter=0.0)
+    car = CarPhysics(p)
+    _drive(car, 0.0, 0.75, 3.0)
     v0 = car.v
-    assert v0 > 3.0
-    trace = np.array(_drive(car, 1.0, 1.0, 0.6))
-    yaw_rate = np.diff(np.unwrap(trace[:, 2])) / car.p.dt
-    a_lat = np.abs(trace[1:, 3] * yaw_rate)
-    assert a_lat.max() <= car.p.mu * G * 1.001
-    kinematic = math.tan(car.p.max_steer) / car.p.wheelbase
-    assert np.abs(yaw_rate).max() < 0.6 * v0 * kinematic  # far wider than the wheels point
+    assert v0 > 2.8
+    trace = np.array(_drive(car, 1.0, 0.75, 0.8))
+    vel = np.diff(trace[:, :2], axis=0) / p.dt  # world-frame velocity of the CG
+    acc = np.diff(vel, axis=0) / p.dt
+    assert np.linalg.norm(acc, axis=1).max() <= p.mu * G + p.rolling_decel + p.aero_drag * v0 * v0 + 0.05
+    speed = np.linalg.norm(vel, axis=1)
+    a_perp = speed[1:] * np.diff(np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))) / p.dt  # path's lateral accel
+    demand = trace[2:, 3] ** 2 * np.tan(trace[2:, 4]) / p.wheelbase  # what the wheels point at, no slip
+    assert demand.max() > 1.4 * p.mu * G
+    assert np.abs(a_perp).max() <= p.mu * G * 1.01
 
 
 def test_invalid_parameters_are_refused() -> None:
@@ -82,6 +90,21 @@ def test_invalid_parameters_are_refused() -> None:
         CarParams(mu=float("nan"))
     with pytest.raises(SimConfigError, match="start_charge"):
         CarParams(start_charge=1.5)
+    with pytest.raises(SimConfigError, match="cg_to_front"):
+        CarParams(cg_to_front=0.3)
+    with pytest.raises(SimConfigError, match="v_dynamic"):
+        CarParams(v_kinematic=0.5, v_dynamic=0.4)
+    with pytest.raises(SimConfigError, match="servo_backlash_deg"):
+        CarParams(servo_backlash_deg=-1.0)
+    with pytest.raises(SimConfigError, match="cornering_stiffness_rear"):
+        CarParams(cornering_stiffness_rear=0.0)
+    with pytest.raises(SimConfigError, match="max_steer_deg"):
+        CarParams(max_steer_deg=120.0)  # tan(120 deg) < 0: full left lock would turn the car right
+    car = CarPhysics(CarParams())
+    with pytest.raises(SimConfigError, match="mu_scale"):
+        car.step(0.0, 0.5, mu_scale=float("nan"))
+    with pytest.raises(SimConfigError, match="dt"):
+        car.step(0.0, 0.5, dt=0.01)  # longer than CarParams.dt
 
 
 def test_same_seed_same_trajectory_and_another_seed_differs() -> None:

@@ -1,21 +1,28 @@
-"""The expert teacher in the paper's three regimes, and spatial belatedness (speed x delay)."""
+"""The expert teacher: the paper's three regimes, the operator's pace, spatial belatedness (speed x delay)."""
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import numpy as np
 import pytest
 
 from car_agent.drive import DelayConfig
 from drivelab.sim import REGIMES, SimConfig, SimConfigError, SpeedPlan, parse_speed
+from drivelab.sim.events import InfractionEvent
 from drivelab.sim.session import drive_laps
+from drivelab.sim.variance import LabVariance
 
-NO_EFFECTS = SimConfig().with_effects(False)  # physics is the same; frames are cheaper
+# Physics as always, frames cheaper, and no lab variance: the pace wander is tested on its own below.
+NO_EFFECTS = dataclasses.replace(SimConfig().with_effects(False), variance=LabVariance.none())
+PACE_ONLY = dataclasses.replace(NO_EFFECTS, variance=dataclasses.replace(LabVariance.none(), pace=True))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("regime", "low", "high"),
-    [("slow", 23.0, 25.5), ("fast", 14.2, 15.5), ("expert", 8.0, 8.7)],  # the paper: 24.25, 14.85, 8.33 s
+    [("slow", 23.5, 25.0), ("fast", 14.4, 15.3), ("expert", 8.1, 8.6)],  # the paper: 24.25, 14.85, 8.33 s
 )
 def test_teacher_drives_ten_clean_laps_in_each_regime(regime: str, low: float, high: float) -> None:
     result = drive_laps(10, config=NO_EFFECTS, plan=regime)
@@ -24,6 +31,34 @@ def test_teacher_drives_ten_clean_laps_in_each_regime(regime: str, low: float, h
     flying = result.lap_times[1:]
     assert all(low < t < high for t in flying), flying
     assert max(flying) - min(flying) < 0.3  # a steady expert
+
+
+def test_expert_with_the_operators_pace_stays_clean_and_spreads_like_the_papers_laps() -> None:
+    """At a fixed target the paper's expert lapped in 8.33 +- 0.41 s; a constant-speed teacher's sd: ~5 ms."""
+    steady = drive_laps(8, config=NO_EFFECTS, plan="expert").lap_times[1:]
+    result = drive_laps(25, config=PACE_ONLY, plan="expert")
+    assert result.completed and not [e for e in result.infractions if isinstance(e, InfractionEvent)]
+    flying = np.array(result.lap_times[1:])
+    assert abs(flying.mean() - 8.33) < 0.4  # measured 8.30 (seed 0)
+    assert 0.2 < flying.std(ddof=1) < 0.83  # the paper's 0.41 s within a factor of 2; measured 0.43
+    assert np.std(steady) < 0.02
+
+
+def test_pace_wander_is_a_seeded_slow_process_of_sim_time() -> None:
+    from drivelab.sim.teacher import PaceWander
+
+    wander = PaceWander(5)
+    t = np.arange(0.0, 20_000.0, 0.5)
+    values = np.array([wander.factor(float(x)) for x in t])
+    assert values.std() == pytest.approx(0.065, rel=0.15) and abs(values.mean() - 1.0) < 0.01
+    lag = round(10.0 / 0.5)  # the 10 s correlation time
+    assert np.corrcoef(values[:-lag], values[lag:])[0, 1] == pytest.approx(np.exp(-1), abs=0.1)
+    # A function of the time alone: asked coarsely or finely, the same values; another seed differs.
+    sparse = PaceWander(5)
+    assert [sparse.factor(float(x)) for x in t[:4000:37]] == list(values[:4000:37])
+    assert PaceWander(6).factor(100.0) != PaceWander(5).factor(100.0)
+    with pytest.raises(SimConfigError, match="pace"):
+        PaceWander(0, sd=0.5)
 
 
 def test_speed_parsing() -> None:
@@ -127,3 +162,38 @@ def test_a_new_speed_cap_replans_the_curvature_profile_live() -> None:
     assert profile(Teacher(Simulator(NO_EFFECTS), teacher.plan)) == after  # as if started with that cap
     assert max(before) == pytest.approx(2.2) and max(after) == pytest.approx(2.0)  # the straights
     assert min(before) < 1.95 and min(after) == pytest.approx(min(before))  # the tightest corner
+
+
+def test_predictive_teacher_predicts_the_pose_where_its_command_arrives_whatever_the_frame_age() -> None:
+    """The free-running camera hands over frames 15-65 ms old; the teacher decides from the state now, so its
+    forward model must run from now over compute + delay + transport, not from the frame's capture instant
+    (that ran the prediction short by the frame age: 39 ms at seed 0)."""
+    from drivelab.sim import make_sim
+
+    quiet = dataclasses.replace(NO_EFFECTS, car=dataclasses.replace(NO_EFFECTS.car, servo_jitter=0.0))
+    latency = 0.124
+    car = make_sim(quiet, speed="fast", predictive=True, latency_s=latency)
+    sim, teacher = car.sim, car.teacher
+    act = sim.params.actuator_delay
+    predicted: list[tuple[float, float]] = []
+    forward = teacher._predict
+
+    def spy(*args: float) -> tuple[float, float, float, float]:
+        out = forward(*args)
+        predicted.append((out[0], out[1]))
+        return out
+
+    teacher._predict = spy  # type: ignore[method-assign]
+    errors, ages = [], []
+    for _ in range(40):  # one frame at a time, by hand: read, decide, apply after the latency
+        obs = car.backend.read()
+        now = sim.time
+        ages.append(now - obs.capture_time)
+        cmd = teacher(obs)
+        sim.step_to(now + latency)
+        car.backend.apply(cmd)
+        sim.step_to(now + latency + act)  # the command reaches the servo and ESC
+        px, py = predicted[-1]
+        errors.append(math.hypot(sim.car.x - px, sim.car.y - py))
+    assert min(ages) > 0.014 and np.mean(ages) > 0.03  # the frames are old (15-65 ms)
+    assert max(errors[10:]) < 0.005  # measured < 1 mm; 3-4 cm when the horizon starts at the capture

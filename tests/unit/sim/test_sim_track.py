@@ -137,7 +137,41 @@ def test_clockwise_tight_and_overlapping_tracks_are_refused() -> None:
 
 
 def test_unknown_track_name_and_missing_file() -> None:
-    with pytest.raises(TrackError, match="unknown track 'nowhere'"):
+    with pytest.raises(
+        TrackError, match=r"unknown track .nowhere.: the built-in tracks are duckietown25, tartu17"
+    ):
         get_track("nowhere")
     with pytest.raises(TrackError, match="cannot read track file"):
         get_track("/nonexistent/track.json")
+
+
+def test_an_open_loop_says_where_it_ends() -> None:
+    spec = json.loads(json.dumps(TARTU17))
+    spec["segments"][2]["length"] += 0.05  # the straight after turn 1 runs along +y: the end lands 5 cm left
+    with pytest.raises(
+        TrackError, match=r"ends 0\.050 m from the start \(x [+-]0\.000 m along .*y \+0\.050 m"
+    ):
+        track_from_spec(spec)
+
+
+def test_a_track_larger_than_a_lab_is_refused_before_it_is_built() -> None:
+    """A typo of 1e6 m once ran numpy out of memory (11 PiB for the overlap check); now a clear TrackError."""
+
+    def oval(straight: float, radius: float) -> dict[str, object]:
+        arc = {"type": "arc", "radius": radius, "angle_deg": 180}
+        return {
+            "name": "oval",
+            "width": 0.75,
+            "segments": [
+                {"type": "straight", "length": straight},
+                arc,
+                {"type": "straight", "length": straight},
+                arc,
+            ],
+        }
+
+    with pytest.raises(TrackError, match="at most 100 m"):
+        track_from_spec(oval(1e6, 1.0))
+    with pytest.raises(TrackError, match=r"room would be 32\.7 x 22\.8 m"):
+        track_from_spec(oval(10.0, 10.0))
+    assert track_from_spec(oval(8.0, 3.0)).length == pytest.approx(16.0 + 6.0 * math.pi, abs=0.01)

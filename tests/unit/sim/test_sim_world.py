@@ -10,6 +10,7 @@ import pytest
 
 from drivelab.core.types import STOP, Command
 from drivelab.sim import InfractionEvent, LapEvent, SimConfig, Simulator
+from drivelab.sim.variance import LabVariance
 
 
 def _hit_the_wall(sim: Simulator) -> None:
@@ -33,7 +34,8 @@ def test_one_wall_hit_gives_one_infraction_and_one_reset() -> None:
     truth = sim.truth()
     assert abs(truth.lateral) < 0.01  # back on the centreline ...
     assert abs(truth.heading_error) < 0.02  # ... heading along the track ...
-    assert truth.speed == 0.0 and truth.wheel_angle == 0.0  # ... at rest
+    assert truth.speed == 0.0  # ... at rest, the wheels at the servo's (drawn) trim
+    assert truth.wheel_angle == pytest.approx(math.radians(sim.params.servo_trim_deg), abs=1e-12)
     assert truth.held and truth.infractions == 1
     assert math.remainder(truth.progress - hit.progress, 17.0) == pytest.approx(0.0, abs=0.05)
     # Held for the penalty time even if a command arrives, then free again; no second infraction.
@@ -104,7 +106,7 @@ def test_lap_event_counts_the_infractions_of_its_lap() -> None:
     from drivelab.core.types import Observation
     from drivelab.sim import Teacher
 
-    sim = Simulator(SimConfig(penalty_s=0.5))
+    sim = Simulator(SimConfig(penalty_s=0.5, variance=LabVariance.none()))  # an even pace: no wander
     _hit_the_wall(sim)
     teacher = Teacher(sim, "expert")
     blank = np.zeros((1, 1, 3), np.uint8)
