@@ -140,12 +140,14 @@ class LapRecord(BaseModel):
     end_seq: int | None
     lap_time_s: float | None
     infractions: int
-    infraction_events: list[int]  # their positions in the stream (a session's event index)
+    # their positions in the stream the table was derived from: a session's event index for a session's table,
+    # the car's live lap-relevant stream (LAP_EVENT_KINDS only) for a car's live table
+    infraction_events: list[int]
     valid: bool  # counts in the statistics: not rejected, no reset during it, time known
     clean: bool  # valid and without infractions
     reason: str | None  # why it is not valid (or not clean)
     split: bool  # one half of a lap the operator split
-    event_index: int  # the crossing that ended it
+    event_index: int  # the crossing that ended it (a position in the same stream)
     mode: str | None
     model_id: str | None
     throttle: float | None

@@ -114,7 +114,9 @@ def test_a_run_started_from_the_page_shows_its_results(page: Any, stack: LiveSta
     assert plot.get_attribute("data-time-unit") == "lap" and plot.get_attribute("data-x-ticks")
     ticks = [float(v) for v in plot.get_attribute("data-y-ticks").split()]
     times = [lap["lap_time_s"] for lap in result["laps"]]
-    assert ticks and min(ticks) <= min(times) and max(times) <= max(ticks) + (ticks[-1] - ticks[0])
+    # round ticks inside the plotted range (chart.niceTicks): they reach every lap time to within one step
+    step = ticks[1] - ticks[0] if len(ticks) > 1 else 0.0
+    assert ticks and min(ticks) - step <= min(times) and max(times) <= max(ticks) + step
     expect(detail.get_by_test_id("run-out-lap")).to_contain_text(f"{result['out_lap']['lap_time_s']:.3f} s")
     save_docs_screenshot(page, "runs.png", bottom_selector='[data-testid="run-detail"]')
 

@@ -208,13 +208,16 @@ def test_a_simulated_car_through_the_car_agent_fills_its_lap_table(live_server: 
         thread.join(10.0)
     assert not thread.is_alive()
     session = _ok(httpx.get(f"{base}/api/sessions/{sid}/laps", headers=hdr))
-    # Live and stored tables agree; only the battery may differ: when a crossing's event came before its
-    # frame, the live table took the frame just before it.
+    # Live and stored tables agree; only the battery may differ (when a crossing's event came before its
+    # frame, the live table took the frame just before it), and the positions of events, which index
+    # different streams: the session's every event (turn margins too) against the car's live lap-relevant
+    # events.
+    positions = {"battery_v", "event_index", "infraction_events"}
     diff = {
         (a["lap"], k): (a[k], b[k])
         for a, b in zip(session["laps"], table["laps"], strict=False)
         for k in a
-        if a[k] != b[k] and k != "battery_v"
+        if a[k] != b[k] and k not in positions
     }
     assert session["source"] == "sim" and not diff, diff
     truth = {lap.lap: lap for lap in sim.sim.laps}  # the simulator's own record of its crossings

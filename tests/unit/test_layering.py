@@ -404,6 +404,12 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
             # Headless evaluation runs (`drivelab run`, `search`) drive the car's own ONNX pilot.
             Allow("drivelab.sim.run", "car_agent.pilots", lazy_only=False),
             Allow("drivelab.sim.run_cli", "car_agent.pilots", lazy_only=True),
+            # The camera's frame statistics are measured on frames stored as the recorder stores them.
+            Allow("drivelab.sim.frame_stats", "car_agent.frames", lazy_only=False),
+            # The docs generator (`make sim-docs`, a developer's tool the car never runs) measures the drive
+            # loop's compute-time distribution and plots with matplotlib, lazily.
+            Allow("drivelab.sim.docgen", "car_agent.compute_time", lazy_only=False),
+            Allow("drivelab.sim.docgen", "matplotlib", lazy_only=True),
         ),
     ),
     (

@@ -300,16 +300,19 @@ export class CarCard {
     }
   }
 
-  /** Show a session event as it happens (laps, infractions, the operator's commands), newest first. */
+  /** Show a session event as it happens (laps, infractions, the operator's commands), newest first; turn
+   * margins only where the car hit the wall. */
   event(ev) {
+    this.laps.event(ev);
+    this.map.event(ev);
+    // The simulator reports every turn's margins (six per lap): only a turn with a wall hit makes the log.
+    if (ev.kind === "turn" && !(ev.data && ev.data.hit === true)) return;
     const item = document.createElement("li");
     item.dataset.kind = ev.kind;
     item.textContent = describeEvent(ev);
     const log = this.el["event-log"];
     log.prepend(item);
     while (log.children.length > MAX_EVENTS_SHOWN) log.lastElementChild.remove();
-    this.laps.event(ev);
-    this.map.event(ev);
   }
 
   /** Show a live frame. While the previous JPEG is still decoding only the newest one waits (slow tab skips). */

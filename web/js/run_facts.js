@@ -1,8 +1,9 @@
 // Pure parts of the runs page: a run's spec and figures as table text, the spec the form builds, and the
 // lap-time plot's data for drawChart. Tested in chromium by tests/browser/test_web_models_runs_modules.py.
 //
-// The records are the server's (drivelab/core/runs.py: RunSpec, RunResult, LapResult; server/run_models.py:
-// RunPublic, RunProgress, CompareRun, SearchPublic). A mean clean lap of null means infinity (no clean lap).
+// The records are the server's (drivelab/core/runs.py: RunSpec, RunResult, LapResult, TurnSummary;
+// server/run_models.py: RunPublic, RunProgress, CompareRun, SearchPublic). A mean clean lap of null means
+// infinity (no clean lap).
 
 import { niceTicks } from "./chart.js";
 
@@ -171,4 +172,35 @@ export function lapPlot(series) {
   // Half a lap of margin each side so the first and last markers are not on the frame.
   const options = { t0: 0.5, t1: n + 0.5, yMin, yMax, traces, timeUnit: "lap" };
   return { data: { t, columns }, options, marks };
+}
+
+/** "3L" for turn 3, a left turn. */
+export function turnName(t) {
+  return `${t.turn}${t.direction === "right" ? "R" : "L"}`;
+}
+
+/**
+ * The per-turn margin table of a run (RunResult.turns, drivelab/core/runs.py TurnSummary): one row per turn,
+ * cells as text. Empty for a run without turn events (a real car, an older run). The margin is the closest a
+ * body corner came to a track edge (cm, 0 when hit); the excursions are the body centre's, off the centreline.
+ */
+export function turnMarginRows(result) {
+  const turns = result && Array.isArray(result.turns) ? result.turns : [];
+  return turns.map((t) => ({
+    turn: turnName(t),
+    hits: `${t.hits} / ${t.laps}`,
+    minMargin: t.min_margin_cm.toFixed(1),
+    meanMargin: t.mean_margin_cm.toFixed(1),
+    maxInside: t.max_inside_cm.toFixed(1),
+    maxOutside: t.max_outside_cm.toFixed(1),
+  }));
+}
+
+/** The run's closest call for its facts line ("closest turn 3L: 4.2 cm from the edge"), or "" without turns. */
+export function describeClosestTurn(result) {
+  const turns = result && Array.isArray(result.turns) ? result.turns : [];
+  if (turns.length === 0) return "";
+  const t = turns.reduce((a, b) => (b.min_margin_cm < a.min_margin_cm ? b : a));
+  if (t.hits > 0) return `turn ${turnName(t)}: ${t.hits} of ${t.laps} laps hit`;
+  return `closest turn ${turnName(t)}: ${t.min_margin_cm.toFixed(1)} cm from the edge`;
 }

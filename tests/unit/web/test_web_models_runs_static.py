@@ -79,7 +79,16 @@ def _snake_reads(*modules: str) -> set[str]:
 
 
 def test_the_runs_page_reads_only_fields_the_server_serves() -> None:
-    from drivelab.core.runs import LapResult, RunResult, RunSpec, SearchResult, SearchSpec, SearchStep
+    from drivelab.core.runs import (
+        LapResult,
+        RunResult,
+        RunSpec,
+        SearchResult,
+        SearchSpec,
+        SearchStep,
+        TurnMargin,
+        TurnSummary,
+    )
     from server.registry_models import ModelPublic
     from server.run_models import (
         CompareRun,
@@ -93,7 +102,8 @@ def test_the_runs_page_reads_only_fields_the_server_serves() -> None:
 
     fields = _fields(
         RunPublic, RunSpec, RunResult, LapResult, RunProgress, CompareRun, RunComparePublic, RunDeleted,
-        SearchPublic, SearchSpec, SearchStep, SearchResult, SearchProgress, ModelPublic,
+        SearchPublic, SearchSpec, SearchStep, SearchResult, SearchProgress, ModelPublic, TurnMargin,
+        TurnSummary,
     )  # fmt: skip
     fields |= {"car_id", "model_id", "m_s", "target_s", "lap_time_s"}  # CarPublic, ModelPilot, the speeds
     used = _snake_reads("runs_page.js", "run_facts.js")
