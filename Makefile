@@ -11,7 +11,7 @@ PORT ?= 8000
 # silences it.
 PIP_FLAGS ?=
 
-.PHONY: up test lint typecheck pytest bench-quick clean chromium postgres
+.PHONY: up test lint typecheck pytest bench-quick sim-docs clean chromium postgres
 
 $(BIN)/python:
 	@echo "==> [1/3] creating $(VENV) with $(PY) and upgrading pip"
@@ -73,6 +73,11 @@ test: lint typecheck pytest
 
 bench-quick: $(VENV)/.installed
 	for b in benchmarks/*.py; do $(BIN)/python $$b --quick || exit 1; done
+
+# Regenerate every measured table and figure of docs/sim.md and docs/tracks.md (a few minutes).
+sim-docs: $(VENV)/.installed
+	$(BIN)/python -m drivelab.sim.docgen
+	$(BIN)/python -m drivelab.sim.track_plot
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache
