@@ -288,6 +288,8 @@ def make_sim(
     predictive option; `teacher.set_latency()` again when the delay changes.
     """
     sim = Simulator(config or SimConfig())
+    if realtime:  # build the textures now, or the first live frame is late by their build (~0.2 s)
+        sim.renderer  # noqa: B018
     if time_scale != 1.0 and not realtime:
         raise SimError("time_scale is for a live (realtime) simulated car; virtual time runs flat out")
     paced = PacedClock(time_scale) if realtime and time_scale != 1.0 else None

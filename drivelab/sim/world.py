@@ -15,7 +15,6 @@ physics step. Resets (a wall hit's penalty, the operator's) put the car exactly 
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -73,8 +72,7 @@ class Simulator:
         self.car = CarPhysics(self.params, seed=cfg.seed)
         friction = self.lab.friction
         # the floor's grip reaches the tyres where the physics takes a grip multiplier
-        takes_mu = "mu_scale" in inspect.signature(CarPhysics.step).parameters
-        self._mu_at = friction.mu_scale if friction is not None and takes_mu else None
+        self._mu_at = friction.mu_scale if friction is not None else None
         self._now_frames = 0  # frames rendered "now" (render()), for their sensor noise
         self._renderer: Renderer | None = None
         self.time = 0.0  # s, sim time (what the virtual clock reads)
@@ -126,7 +124,8 @@ class Simulator:
     def reset(self, progress: float | None = None) -> None:
         """Put the car at rest on the centreline (at `progress` or the nearest point), heading along it.
 
-        The operator's reset: no infraction is recorded and no penalty is held; laps and timers go on.
+        The operator's reset: no infraction is recorded and no new penalty is held (the hold of a wall hit
+        still runs out: the paper's penalty is time, not place); laps and timers go on.
         """
         s = self._progress if progress is None else progress % self.track.length
         x, y, h = self.track.pose_at(s)
