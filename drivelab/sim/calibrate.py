@@ -35,6 +35,17 @@ from drivelab.sim.physics import CarParams
 
 Pos = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 SampleList = Annotated[list[tuple[float, float]], Field(min_length=5, max_length=100_000)]
+# What a 1:10 car can plausibly have: a derived value outside is a measurement error, named as such.
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "rolling_decel": (0.02, 2.0),  # m/s^2 (crr 0.002-0.2)
+    "coast_decel": (0.0, 5.0),  # m/s^2 of ESC drag brake (0: none)
+    "aero_drag": (0.0, 0.5),  # 1/m
+    "actuator_delay": (0.0, 0.3),  # s
+    "servo_tau": (0.005, 0.5),  # s
+    "servo_slew": (0.5, 40.0),  # rad/s
+    "free_speed": (0.3, 30.0),  # m/s
+}
+MIN_DRAG = 1e-3  # m/s^2: CarParams needs a positive drag brake; an ESC without one gets this much
 UNDERSTEER_RESOLUTION_M = 0.02  # m; a fast circle this close to the slow one: no measurable understeer
 STIFFNESS_SCALES = (0.1, 10.0)  # the bisection's bracket on the cornering-stiffness scale
 
@@ -313,6 +324,12 @@ def calibrate(m: Measurements, base: CarParams | None = None) -> Calibration:
 
     def put(name: str, value: float, source: str) -> None:
         nonlocal p
+        lo, hi = PLAUSIBLE.get(name, (-math.inf, math.inf))
+        if not lo <= value <= hi:
+            raise SimConfigError(
+                f"{source}: gives {name} = {value:.4g}, outside what a 1:10 car has ({lo:g} to {hi:g}):"
+                " check the measurement"
+            )
         try:
             p = replace(p, **{name: float(value)})
         except SimConfigError as exc:
@@ -358,11 +375,16 @@ def calibrate(m: Measurements, base: CarParams | None = None) -> Calibration:
                 "rolling_decel and coast_decel split in the defaults' ratio: add a roll_down to measure it"
             )
         drag = a0 - p.rolling_decel
-        if drag <= 0:
+        if m.roll_down is not None and drag < -0.05 * a0:
+            raise SimConfigError(
+                f"roll_down: the car with the motor unplugged slows harder ({p.rolling_decel:.3f} m/s^2) than"
+                f" with the ESC's drag brake (coast_down: {a0:.3f} m/s^2); measure both from the same speed"
+            )
+        if drag <= MIN_DRAG:
             notes.append(
                 f"coast_down ({a0:.3f} m/s^2) is no more than the roll-down: the ESC has no drag brake"
             )
-            drag = 1e-3
+            drag = MIN_DRAG
         put("coast_decel", drag, "coast_down minus rolling")
     if m.fast_circle is not None:
         fc = m.fast_circle

@@ -61,7 +61,11 @@ def _calibrate(args: argparse.Namespace) -> int:
     if capability is not None:
         provenance["capability_lap_s"] = capability.lap_time_s
     if args.out:
-        save_car_file(args.out, result.params, name=measurements.name, provenance=provenance)
+        try:
+            save_car_file(args.out, result.params, name=measurements.name, provenance=provenance)
+        except OSError as exc:
+            print(f"error: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     if args.json:
         out = {"name": measurements.name, "params": changed_fields(result.params), **provenance}
         if args.out:
@@ -78,12 +82,14 @@ def _calibrate(args: argparse.Namespace) -> int:
     if capability is not None:
         if capability.lap_time_s == float("inf"):
             print(f"capability: no clean lap on {args.track} with the plans tried")
-        else:
+        elif args.track == "tartu17":  # the paper's track: its expert mean is the bar
             verdict = "faster than" if capability.lap_time_s < PAPER_EXPERT_LAP_S else "slower than"
             print(
                 f"capability: fastest clean lap on {args.track} {capability.lap_time_s:.2f} s "
                 f"({verdict} the paper's expert mean {PAPER_EXPERT_LAP_S} s)"
             )
+        else:
+            print(f"capability: fastest clean lap on {args.track} {capability.lap_time_s:.2f} s")
     if args.out:
         print(f"wrote {args.out}: use it with `drivelab sim drive --car {args.out}`")
     return 0

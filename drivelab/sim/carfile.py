@@ -58,10 +58,11 @@ def load_car_file(path: str | Path) -> CarParams:
 
 
 def changed_fields(params: CarParams, base: CarParams | None = None) -> dict[str, float]:
-    """The fields of `params` that differ from `base` (the defaults), rounded for a readable file."""
+    """The fields of `params` that differ from `base` (the defaults), exactly (a rounded value could leave
+    CarParams' range)."""
     ref = base or CarParams()
     return {
-        f.name: round(float(getattr(params, f.name)), 6)
+        f.name: float(getattr(params, f.name))
         for f in fields(CarParams)
         if getattr(params, f.name) != getattr(ref, f.name)
     }

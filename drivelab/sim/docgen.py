@@ -49,6 +49,7 @@ SWEEP_SPEEDS = (0.8, 1.2, 1.6, 2.2, 2.8)
 SWEEP_DELAYS_MS = (0, 25, 50, 75, 100, 150, 200)
 SWEEP_LAPS = 3
 VARIANCE_SEEDS = (0, 1, 2, 3, 4)
+MSD_SEEDS = (0, 1, 2)  # one lap each
 
 
 def _f(x: float, digits: int = 2) -> str:
@@ -398,7 +399,7 @@ def frame_age_block() -> str:
             "frame age mean",
             "p5 / p95",
             "max",
-            "capture → actuation p50",
+            "capture → apply p50 (+30 ms transport)",
         ],
         rows,
     )
@@ -407,7 +408,7 @@ def frame_age_block() -> str:
 def frame_msd_block() -> str:
     from drivelab.sim.frame_stats import frame_msd
 
-    slow, fast = frame_msd("slow"), frame_msd("fast")
+    slow, fast = frame_msd("slow", seeds=MSD_SEEDS), frame_msd("fast", seeds=MSD_SEEDS)
     ratio = fast / slow
     rows = [
         ["slow", f"{slow:.1f}", f"{PAPER_MSD['slow']}"],

@@ -326,11 +326,11 @@ def run_table(result: Any) -> str:
             f"{lap.lap:>4} {lap.lap_time_s:>8.3f} {lap.infractions:>5} {'yes' if lap.clean else 'no':>6}"
         )
     per10 = "-" if result.infractions_per_10_laps is None else f"{result.infractions_per_10_laps:.1f}"
-    mean = _inf(result.mean_clean_lap_s)
+    mean = "none (no clean lap)" if result.mean_clean_lap_s is None else f"{result.mean_clean_lap_s:.3f} s"
     rtf = result.realtime_factor or 0.0
     lines += [
         f"session {result.session_id}: {len(result.laps)}/{result.spec.laps} laps, {result.clean_laps} "
-        f"clean, {result.infractions} infractions ({per10} per 10 laps), mean clean lap {mean} s",
+        f"clean, {result.infractions} infractions ({per10} per 10 laps), mean clean lap {mean}",
         f"{result.drive_time_s:.1f} s sim in {result.wall_s:.2f} s wall ({rtf:.0f}x real time)",
     ]
     if result.detail:

@@ -203,6 +203,12 @@ class Simulator:
         length = self.track.length
         odo_prev = self._odometer
         self._odometer = odo_prev + math.remainder(s - prev, length)
+        rel = car.yaw - th
+        half_w, half_l = self._half_body
+        reach = half_w * abs(math.cos(rel)) + half_l * abs(math.sin(rel))
+        # a turn's window may end on the start line: its margins come before the lap they belong to
+        if (turn := self._margins.step(t, self._odometer, lat, reach, self.frame_seq)) is not None:
+            self._events.append(turn)
         target = (self._laps_done + 1) * length
         if self._odometer >= target:  # also after a reset that moved the car over the line
             frac = min(1.0, max(0.0, (target - odo_prev) / max(self._odometer - odo_prev, 1e-12)))
@@ -221,11 +227,6 @@ class Simulator:
             )
             self._lap_start = t_cross
             self._lap_infractions = 0
-        rel = car.yaw - th
-        half_w, half_l = self._half_body
-        reach = half_w * abs(math.cos(rel)) + half_l * abs(math.sin(rel))
-        if (turn := self._margins.step(t, self._odometer, lat, reach, self.frame_seq)) is not None:
-            self._events.append(turn)
         if abs(lat) + reach > self._edge:
             self._wall_hit(t, s, lat)
 

@@ -181,3 +181,33 @@ def test_cli_refuses_a_bad_file_with_one_line(tmp_path: Path, capsys: pytest.Cap
     assert "fast_circle" in err and "exactly one of" in err and "Traceback" not in err
     assert main(["sim", "drive", "--car", str(bad), "--laps", "1"]) == 2
     assert "car file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"coast_down": {"from_speed_m_s": 2.0, "distance_m": 0.01}}, "outside what a 1:10 car has"),
+        ({"roll_down": {"from_speed_m_s": 2.0, "distance_m": 1.5}}, "roll_down: the car with the motor"),
+    ],
+)
+def test_implausible_derived_values_name_the_measurement(change: dict, message: str) -> None:
+    m = {**_measurements(), **change}
+    m.pop("fast_circle")
+    with pytest.raises(SimConfigError, match=message):
+        calibrate(parse_measurements(m))
+
+
+def test_a_coast_down_with_no_drag_brake_still_writes_a_loadable_car(tmp_path: Path) -> None:
+    same = {"from_speed_m_s": 2.0, "distance_m": 3.0}  # motor unplugged or not: the ESC brakes nothing
+    m = {"turning_circle_m": 1.36, "coast_down": same, "roll_down": same}
+    result = calibrate(parse_measurements(m))
+    path = save_car_file(tmp_path / "car.json", result.params, name="x", provenance={})
+    assert load_car_file(path).coast_decel > 0 and any("no drag brake" in n for n in result.notes)
+
+
+def test_cli_write_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    example = REPO / "docs" / "examples" / "car-measurements.json"
+    for out in (tmp_path / "missing" / "car.json", tmp_path):
+        assert main(["sim", "calibrate", str(example), "-o", str(out), "--no-capability"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: cannot write") and "Traceback" not in err

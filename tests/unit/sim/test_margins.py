@@ -266,3 +266,15 @@ def test_results_without_turns_stay_backwards_compatible() -> None:
     assert RunResult.model_validate(stored).turns == []
     with pytest.raises(ValueError):
         TurnMargin(turn=1, direction="left", inside_cm=1.0, outside_cm=1.0, margin_cm=-1.0, hit=False)
+
+
+def test_a_laps_turn_events_all_come_before_its_lap_event() -> None:
+    from drivelab.sim import LabVariance, SimConfig
+    from drivelab.sim.events import LapEvent, TurnEvent
+    from drivelab.sim.session import drive_laps
+
+    seen: list[object] = []
+    drive_laps(2, config=SimConfig(variance=LabVariance.none()), plan="expert", on_event=seen.append)
+    for lap in (e for e in seen if isinstance(e, LapEvent)):
+        before = [e for e in seen[: seen.index(lap)] if isinstance(e, TurnEvent) and e.lap == lap.lap]
+        assert len(before) == 6, f"lap {lap.lap}: {len(before)} of its 6 turns before its lap event"
