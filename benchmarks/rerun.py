@@ -2,10 +2,12 @@
 
 This process runs what the server runs for Rerun (server/rerun_viewer.py: the `rerun --serve-web` process
 with the gRPC proxy and the web viewer; server/rerun_bridge.py: the bridge, its bounded queue and its logger
-thread, logging through drivelab/viz/layout.py with the live, low-latency batcher). N simulated cars' frames
-are fed to the bridge at 20 Hz each, exactly as the hub's frame listener hands them over (header + JPEG;
-160x120 JPEGs of a blurred texture, ~7 KB, like the simulator's), so the car -> server leg (measured by
-benchmarks/ingest.py) is not in these figures: the clock starts when the server has the frame.
+thread, logging each car's frames column-wise through drivelab/viz/layout.py, past the SDK's batcher).
+N simulated cars' frames are fed to the bridge at 20 Hz each, exactly as the hub's frame listener hands them
+over (header + JPEG; 160x120 JPEGs of a blurred texture, ~5 KB, like the simulator's), so the car -> server
+leg (measured by benchmarks/ingest.py) is not in these figures: the clock starts as the server has the frame.
+The cars are in step (all N frames of a tick handed over at once) unless `--stagger` spreads each car's frames
+over the 50 ms period, as cars that are not synchronised arrive.
 
 - **CPU per car-second**: this process's CPU time (bridge thread, Rerun's own encoder and gRPC threads)
   over the measured seconds, divided by cars x seconds, less the feeder thread's own CPU (building each
@@ -25,7 +27,7 @@ medians over repeats. A level *holds* when every frame reached the viewer once a
 level's (with none, the smallest level's); `goals_met_at_every_level`, `failed_levels` and `levels` (each
 level's figures and whether it held) say the rest.
 
-    python benchmarks/rerun.py [--quick] [--levels 1,10,50] [--seconds 8] [--repeats 3]
+    python benchmarks/rerun.py [--quick] [--levels 1,10,50] [--seconds 8] [--repeats 3] [--stagger]
 """
 
 from __future__ import annotations
@@ -140,7 +142,9 @@ class ViewerClient:
                 p.wait(10)
 
 
-def run_level(cars: int, seconds: float, jpegs: list[bytes], rerun: Path, work: Path) -> dict[str, float]:
+def run_level(
+    cars: int, seconds: float, jpegs: list[bytes], rerun: Path, work: Path, *, stagger: bool = False
+) -> dict[str, float]:
     import psutil
 
     from drivelab.core.wire import FrameHeader
@@ -170,6 +174,8 @@ def run_level(cars: int, seconds: float, jpegs: list[bytes], rerun: Path, work: 
             feeder0 = time.thread_time()
             measured_from = len(handed)
         for car in range(cars):
+            if stagger and car and (pause := due + car * period / cars - time.monotonic()) > 0:
+                time.sleep(pause)  # car k's frames k/cars of a period after car 0's
             seq = car * SEQ_BASE + tick + 1
             header = FrameHeader(
                 seq=seq, capture_time=due, steering=math.sin(tick / 20), throttle=0.3,
@@ -222,6 +228,9 @@ def main() -> None:
     ap.add_argument("--levels", help="car counts, comma-separated (default 1,10,50; quick 1,10)")
     ap.add_argument("--seconds", type=float, help="measured seconds per run (default 8; quick 4)")
     ap.add_argument("--repeats", type=int, help="interleaved repeats (default 3; quick 1)")
+    ap.add_argument(
+        "--stagger", action="store_true", help="cars out of step: each car's frames spread over the period"
+    )
     args = ap.parse_args()
     levels = [int(x) for x in (args.levels or ("1,10" if args.quick else "1,10,50")).split(",")]
     seconds = args.seconds or (4.0 if args.quick else 8.0)
@@ -239,7 +248,7 @@ def main() -> None:
         for r in range(repeats):
             order = levels[r % len(levels) :] + levels[: r % len(levels)]  # interleaved, rotated
             for cars in order:
-                runs[cars].append(run_level(cars, seconds, jpegs, rerun, work))
+                runs[cars].append(run_level(cars, seconds, jpegs, rerun, work, stagger=args.stagger))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -247,7 +256,8 @@ def main() -> None:
         return statistics.median(run[key] for run in runs[cars])
 
     avg_kb = sum(map(len, jpegs)) / len(jpegs) / 1024
-    print(f"Rerun live logging (rerun-sdk {rr.__version__}), {HZ:.0f} Hz per car, JPEG {avg_kb:.1f} KB, "
+    print(f"Rerun live logging (rerun-sdk {rr.__version__}), {HZ:.0f} Hz per car "
+          f"({'staggered' if args.stagger else 'in step'}), JPEG {avg_kb:.1f} KB, "
           f"{seconds:.0f} s x {repeats} interleaved repeat(s), medians")  # fmt: skip
     head = (f"{'cars':>5} {'frames':>7} {'missing':>7} {'dropped':>7} {'cpu ms/car-s':>12} "
             f"{'logger ms':>9} {'feeder ms':>9} {'proxy ms':>8} {'viewer p50':>10} {'p99':>7} "
@@ -297,6 +307,7 @@ def main() -> None:
                             "viewer_latency_p99_ms": round(med(n, "p99_ms"), 1),
                             "dropped": int(med(n, "dropped"))} for n in levels},
         "goals": {"cpu_ms_per_car_s": GOAL_CPU_MS, "viewer_latency_p50_ms": GOAL_P50_MS},
+        "cars_staggered": args.stagger,
     }  # fmt: skip
     print(json.dumps(result))
 

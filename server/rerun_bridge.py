@@ -5,8 +5,11 @@ bounded queue (the oldest frame is dropped, and counted, when it is full: the re
 matters, a slow viewer only sees gaps). One logger thread drains the queue and logs through the one layout
 (`drivelab.viz.layout`) into one recording per car boot (recording id `<car>-<boot>`, application id
 `drivelab`, so the viewer shares one blueprint), whose sinks are the server's gRPC proxy
-(server/rerun_viewer.py) and, with `rerun_save_dir`, an .rrd file. A car with several frames waiting is
-logged column-wise in one call (what keeps the thread ahead at many cars).
+(server/rerun_viewer.py) and, with `rerun_save_dir`, an .rrd file. Each round of the thread logs every
+car's waiting frames column-wise, one chunk per entity for all of them, handed to the SDK in one call
+(`layout.log_frames`): they bypass the SDK's batcher and its flush tick, so a frame reaches the viewer as soon
+as it is logged, one frame or forty. A round starts at most every ROUND_S (20 ms), so frames arriving faster
+share one wake-up of the thread; one car's frames 50 ms apart never wait.
 
 An ended recording is not freed by dropping it: the SDK keeps every recording (its batcher and sink threads,
 its buffers) until `flush_and_cleanup_orphaned_recordings`, which blocks until *every* live recording has
@@ -14,16 +17,18 @@ flushed, for ever on a frozen viewer. So an ended boot goes to `layout.release`,
 process, shared with the .rrd exports) runs that sweep, and the logger thread never waits on it (without it
 each car boot left 4 threads and ~1.5 MB behind).
 
-Per entity, a recording's rows reach its sinks in the order they were logged: a lone frame is logged
-row-wise (through the SDK's batcher, held up to its 50 ms flush tick) and a backlog column-wise (sent straight
-to the sinks), so before a backlog follows a lone frame the batcher is flushed without waiting (compute
-only, no sink I/O); else the backlog overtook the frame before it (frame 1 landed after frames 2..40).
+Per entity, a recording's frames reach its sinks in the order they were logged: frames only ever go as chunks,
+in order. (An earlier shape logged a lone frame row-wise, held in the batcher up to its flush tick, and a
+backlog column-wise: the backlog then overtook the frame before it unless the batcher was flushed between.)
+Events are rows through the batcher (a TextLog line on its frame's timeline), flushed right after the round
+logs them; the batcher's own tick (ROW_FLUSH_TICK_S) is a safety net.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import queue
 import threading
 import time
 from collections import deque
@@ -47,6 +52,15 @@ log = logging.getLogger(__name__)
 DEFAULT_QUEUE_FRAMES = 2000  # 1 s of 100 cars at 20 Hz; ~10 MB of 160x120 JPEGs
 EVENT_QUEUE = 10_000  # events are few and matter (laps): their own queue, never pushed out by frames
 FLUSH_TIMEOUT_S = 2.0  # a recording's last data at the end of a boot: a stalled viewer is waited on no longer
+# The batcher's tick only carries rows the thread did not flush itself (it flushes after events and a new
+# recording's styling): frames go past the batcher. A 50 ms tick cost each car's batcher thread 20 wake-ups a
+# second for nothing: 2.8 against 1.4 ms CPU per car-second at one car (its thread's schedstat, 2 cores).
+ROW_FLUSH_TICK_S = 0.5
+# A round of the logger thread starts at most this often: frames arriving faster (cars out of step, 200 frames
+# a second at 10 cars) are gathered and logged in one wake-up, whose first work runs cold on this machine
+# (~0.3-0.5 ms of CPU). One car at 20 Hz (a frame per 50 ms) never waits; a gathered frame waits < 20 ms.
+# `benchmarks/rerun.py --stagger`, 10 cars: ~18 ms CPU per car-second with it, 22-28 without (p50 11 vs 2 ms).
+ROUND_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -78,7 +92,6 @@ class CarStream:
     last_seq: int | None = None
     last_capture_time: float | None = None
     path: Path | None = None
-    rows_batched: bool = False  # a frame was logged row-wise since the last batcher flush (see _log_frames)
 
 
 JpegLookup = Callable[[str], tuple[str, bytes] | None]  # car_id -> (boot_id, JPEG) of its newest frame
@@ -94,16 +107,18 @@ class RerunBridge:
         *,
         queue_frames: int = DEFAULT_QUEUE_FRAMES,
         save_dir: Path | None = None,
-        low_latency: bool = True,
     ) -> None:
         self.grpc_url = grpc_url
         self.latest_jpeg = latest_jpeg
         self.save_dir = save_dir
-        self.low_latency = low_latency
         self.queue_frames = queue_frames
         self._frames: deque[_FrameItem] = deque(maxlen=queue_frames)
         self._events: deque[_EventItem] = deque(maxlen=EVENT_QUEUE)
-        self._wake = threading.Event()
+        # A token per wake-up owed to the logger thread; `_signalled` keeps it at most one. A C-level queue:
+        # its get() is the cheapest hand-off between threads (a threading.Event's wait is Python-level, ~15 us
+        # more per frame at one car, where every frame is a wake-up).
+        self._wake: queue.SimpleQueue[None] = queue.SimpleQueue()
+        self._signalled = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.streams: dict[str, CarStream] = {}  # car_id -> its current recording (logger thread only)
@@ -130,13 +145,20 @@ class RerunBridge:
         if len(self._frames) >= self.queue_frames:
             self.dropped_frames += 1
         self._frames.append(_FrameItem(car_id, boot_id, header, jpeg))
-        self._wake.set()
+        self._signal()
 
     def offer_event(self, car_id: str, boot_id: str, event: Event) -> None:
         if len(self._events) >= EVENT_QUEUE:
             self.dropped_events += 1
         self._events.append(_EventItem(car_id, boot_id, event))
-        self._wake.set()
+        self._signal()
+
+    def _signal(self) -> None:
+        """Wake the logger thread, unless a wake-up is already on its way (the thread clears the flag, then
+        drains: what was queued while the flag was set is in that round)."""
+        if not self._signalled:
+            self._signalled = True
+            self._wake.put(None)
 
     def event_listener(self, boot_of: Callable[[str], str]) -> Callable[[str, Event], None]:
         """Hub event listener; boot_of(car_id) names the car's current boot (its recording)."""
@@ -159,7 +181,7 @@ class RerunBridge:
     def stop(self, timeout_s: float = 10.0) -> None:
         """Log what is queued, end every recording (an .rrd file gets its footer) and stop the thread."""
         self._stop.set()
-        self._wake.set()
+        self._wake.put(None)
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
@@ -170,11 +192,14 @@ class RerunBridge:
 
     def _run(self) -> None:
         try:
+            last_round = -ROUND_S
             while True:
-                self._wake.wait()
-                self._wake.clear()
-                self._drain()
-                self.cpu_s = time.thread_time()
+                self._wake.get()
+                if (gather := last_round + ROUND_S - time.monotonic()) > 0 and not self._stop.is_set():
+                    time.sleep(gather)
+                self._signalled = False
+                last_round = time.monotonic()
+                self._drain()  # updates cpu_s
                 if self._stop.is_set() and not self._frames and not self._events:
                     break
         finally:
@@ -197,6 +222,7 @@ class RerunBridge:
                     self._log_frames(car_id, boot_id, items)
                 except Exception as exc:  # a bad value or a Rerun failure: those frames, not the thread
                     self._failed(car_id, exc, len(items))
+            with_events: set[str] = set()
             while self._events:
                 try:
                     ev = self._events.popleft()
@@ -204,8 +230,15 @@ class RerunBridge:
                     break
                 try:
                     self._log_event(ev)
+                    with_events.add(ev.car_id)
                 except Exception as exc:
                     self._failed(ev.car_id, exc, 1)
+            for car_id in with_events:  # events are rows: on to the sinks now, not at the batcher's tick
+                if (stream := self.streams.get(car_id)) is not None:
+                    try:
+                        stream.rec.flush(timeout_sec=0.0)  # starts the flush, waits on nothing
+                    except Exception as exc:
+                        self._failed(car_id, exc, 0)
             self.cpu_s = time.thread_time()  # per round: a long backlog still shows its cost
 
     def _failed(self, car_id: str, exc: Exception, n: int) -> None:
@@ -221,7 +254,7 @@ class RerunBridge:
             del self.streams[car_id]
             stream = None  # its last reference: the SDK now counts it orphaned, and the reaper frees it
         recording_id = f"{car_id}-{boot_id}" if boot_id else car_id
-        rec = layout.new_recording(layout.APPLICATION_ID, recording_id, low_latency=self.low_latency)
+        rec = layout.new_recording(layout.APPLICATION_ID, recording_id, flush_tick_s=ROW_FLUSH_TICK_S)
         sinks: list[rr.GrpcSink | rr.FileSink] = []
         if self.grpc_url is not None:
             sinks.append(rr.GrpcSink(self.grpc_url))
@@ -240,6 +273,7 @@ class RerunBridge:
             f"- boot: `{boot_id or 'unknown'}`\n- recording: `{recording_id}`\n"
             f"- started: {time.strftime('%Y-%m-%d %H:%M:%S')}\n",
         )
+        rec.flush(timeout_sec=0.0)  # the styling and markdown rows on to the sinks now, not at the tick
         stream = CarStream(car_id, boot_id, recording_id, rec, path=path)
         self.streams[car_id] = stream
         log.info("Rerun bridge: car %s recording %s", car_id, recording_id)
@@ -247,14 +281,8 @@ class RerunBridge:
 
     def _log_frames(self, car_id: str, boot_id: str, items: list[_FrameItem]) -> None:
         stream = self._stream(car_id, boot_id)
-        if len(items) == 1:
-            layout.log_frame(stream.rec, items[0].header, items[0].jpeg)
-            stream.rows_batched = True
-        else:  # a backlog: column-wise, one call per entity instead of one per frame
-            if stream.rows_batched:  # hand the batcher's rows over first, or the backlog overtakes them
-                stream.rec.flush(timeout_sec=0.0)  # synchronous in the batcher only: no sink is waited on
-                stream.rows_batched = False
-            layout.log_frames(stream.rec, [i.header for i in items], [i.jpeg for i in items])
+        # one chunk per entity for all of the car's waiting frames, sent at once (see layout.log_frames)
+        layout.log_frames(stream.rec, [i.header for i in items], [i.jpeg for i in items])
         last = items[-1].header
         stream.frames += len(items)
         stream.last_seq = last.seq

@@ -22,14 +22,17 @@ and `replay/...` for model replay.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import operator
+import struct
 import threading
 import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
-import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun import bindings as rr_bindings
@@ -136,16 +139,19 @@ def new_recording(
     application_id: str,
     recording_id: str,
     *,
-    low_latency: bool = False,
+    flush_tick_s: float | None = None,
     log_time: bool = False,
 ) -> rr.RecordingStream:
     """A recording stream for one car session, styled (see style()); set its sinks next (what is logged before
     a sink is set is buffered and reaches the first sink).
 
-    `low_latency` flushes chunks every 50 ms (live viewing: p50 ≈17 ms to the viewer instead of ≈118 ms);
-    `log_time` keeps Rerun's automatic `log_time` timeline (off by default: an export's log time is only the
-    moment it was exported)."""
-    batcher = rr.ChunkBatcherConfig(flush_tick=0.05) if low_latency else None
+    `flush_tick_s`: how often the SDK's batcher flushes the rows it holds (None: the SDK's default, 200 ms).
+    Only rows wait on it (`rr.log`: events, styling, markdown); frames logged with log_frames go as chunks,
+    past the batcher, and `rec.flush(timeout_sec=0.0)` hands the rows on at once. `log_time` keeps Rerun's
+    automatic `log_time` timeline (off by default: an export's log time is only when it was exported)."""
+    if flush_tick_s is not None and not (math.isfinite(flush_tick_s) and flush_tick_s > 0):
+        raise ValueError(f"flush_tick_s must be a positive number of seconds, not {flush_tick_s}")
+    batcher = None if flush_tick_s is None else rr.ChunkBatcherConfig(flush_tick=flush_tick_s)
     rec = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher)
     rec.set_log_time_enabled(log_time)
     style(rec)
@@ -317,71 +323,201 @@ def log_frame(
     """One frame: its JPEG (None: none) and every series value it has, at its seq and capture time.
 
     `header` is the wire FrameHeader (live) or a stored frame (export; its wall_time is then used too);
-    `deleted` logs the frame's deletion mark (None: not logged, as live frames have none)."""
-    set_frame_time(rec, header.seq, header.capture_time, getattr(header, "wall_time", None))
-    if jpeg:
-        rec.log(ENTITY.camera, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
-    for s in FRAME_SERIES:
-        value = getattr(header, s.field)
-        if value is not None:
-            rec.log(s.entity, rr.Scalars(float(value)))
-    if deleted is not None:
-        rec.log(ENTITY.deleted, rr.Scalars(1.0 if deleted else 0.0))
+    `deleted` logs the frame's deletion mark (None: not logged, as live frames have none). The same chunks as
+    log_frames of one frame: sent at once, not held by the recording's batcher."""
+    marks = None if deleted is None else [deleted]
+    log_frames(rec, [header], None if jpeg is None else [jpeg], deleted=marks)
 
 
 def log_frames(
     rec: rr.RecordingStream,
     headers: Sequence[FrameHeader],
-    jpegs: Sequence[bytes] | None = None,
+    jpegs: Sequence[bytes | None] | None = None,
     *,
     deleted: Sequence[bool] | None = None,
 ) -> None:
-    """Many frames at once, column-wise (what log_frame does per frame, for a batch: an export's speed).
+    """Frames, column-wise: one chunk per entity (camera, each series, `deleted`) for the whole batch, all
+    handed to the recording in one call, bypassing its batcher (they reach the sinks at once).
 
-    `jpegs` (one per header, or None for none) and `deleted` (one per header) as in log_frame."""
-    if not headers:
+    `jpegs` (one per header, None or empty for none; or None for no camera at all) and `deleted` (one per
+    header) as in log_frame. A frame whose capture time or wall time cannot be placed (a duration or a
+    timestamp holds int64 nanoseconds) takes the whole batch off that timeline, a lone frame only itself; a
+    series value that is None is left out (that frame has no point). Like `send_columns`, this sets no
+    `log_time`.
+
+    Why not `rr.log` per frame or `rr.send_columns` per entity: the live bridge logs up to 9 entities for
+    each frame, mostly one frame per wake-up of its thread, and after a wake-up this machine runs the first
+    code cold (caches lost while the core idled); the SDK's per-call Python (archetype conversion,
+    `pa.array` from lists, one batcher wake-up per row) then cost 1.0-1.05 ms a frame, these raw columns
+    built from packed buffers 0.6-0.75 ms (thread CPU, 50 ms apart; benchmarks/rerun.py has the whole)."""
+    n = len(headers)
+    if n == 0:
         return
-    seqs = np.fromiter((h.seq for h in headers), dtype=np.int64, count=len(headers))
-    times = np.array([h.capture_time for h in headers], dtype=np.float64)
-    walls = [getattr(h, "wall_time", None) for h in headers]
+    if jpegs is not None and len(jpegs) != n:
+        raise ValueError(f"{len(jpegs)} JPEGs for {n} frames")
+    if deleted is not None and len(deleted) != n:
+        raise ValueError(f"{len(deleted)} deletion marks for {n} frames")
+    if n == 1 and deleted is None:  # every live frame
+        chunks = _one_frame_chunks(headers[0], None if jpegs is None else jpegs[0])
+    else:
+        chunks = _batch_chunks(headers, jpegs, deleted)
+    if chunks:
+        rr_bindings.send_chunks(chunks, recording=rec.to_native())
 
-    def indexes(mask: np.ndarray | None) -> list[rr.TimeColumn]:
-        s, t = (seqs, times) if mask is None else (seqs[mask], times[mask])
-        cols = [rr.TimeColumn(TIMELINES.frame, sequence=s)]
-        if np.all(np.isfinite(t)) and np.all(np.abs(t) < _MAX_DURATION_S):
-            cols.append(rr.TimeColumn(TIMELINES.capture_time, duration=t))
-        if all(w is not None for w in walls):
-            w = np.array(walls, dtype=np.float64)
-            cols.append(rr.TimeColumn(TIMELINES.wall_time, timestamp=w if mask is None else w[mask]))
-        return cols
+
+def _batch_chunks(
+    headers: Sequence[FrameHeader], jpegs: Sequence[bytes | None] | None, deleted: Sequence[bool] | None
+) -> list[rr_bindings.ChunkInternal]:
+    """log_frames' chunks: one per entity for all of `headers` (checked to match `jpegs` and `deleted`)."""
+    index = _Index(headers)
+    chunks: list[rr_bindings.ChunkInternal] = []
+
+    def add(entity: str, keep: list[int] | None, components: dict[rr.ComponentDescriptor, pa.Array]) -> None:
+        chunks.append(rr_bindings.ChunkInternal.from_columns(entity, index.columns(keep), components))
 
     if jpegs is not None:
-        if len(jpegs) != len(headers):
-            raise ValueError(f"{len(jpegs)} JPEGs for {len(headers)} frames")
-        keep = np.array([bool(j) for j in jpegs])
-        blobs = [j for j in jpegs if j]
-        if blobs:
-            rec.send_columns(
-                ENTITY.camera,
-                indexes=indexes(None if keep.all() else keep),
-                columns=rr.EncodedImage.columns(blob=blobs, media_type=["image/jpeg"] * len(blobs)),
-            )
-    for s in FRAME_SERIES:
-        raw = [getattr(h, s.field) for h in headers]
-        mask = np.array([v is not None for v in raw])
-        if not mask.any():
+        keep = [i for i, j in enumerate(jpegs) if j]
+        if keep:
+            whole = len(keep) == len(headers)
+            blobs: list[bytes] = [jpegs[i] for i in keep]  # type: ignore[misc]  # the falsy ones are out
+            add(ENTITY.camera, None if whole else keep, _camera_columns(blobs))
+    rows = [_series_values(h) for h in headers]
+    for s, values in zip(FRAME_SERIES, zip(*rows, strict=True), strict=True):
+        if None not in values:
+            add(s.entity, None, {_SCALAR: _f64(values)})
             continue
-        values = np.array([v for v in raw if v is not None], dtype=np.float64)
-        rec.send_columns(
-            s.entity,
-            indexes=indexes(None if mask.all() else mask),
-            columns=rr.Scalars.columns(scalars=values),
-        )
+        keep = [i for i, v in enumerate(values) if v is not None]
+        if keep:
+            add(s.entity, keep, {_SCALAR: _f64([values[i] for i in keep])})
     if deleted is not None:
-        if len(deleted) != len(headers):
-            raise ValueError(f"{len(deleted)} deletion marks for {len(headers)} frames")
-        flags = np.array([1.0 if d else 0.0 for d in deleted], dtype=np.float64)
-        rec.send_columns(ENTITY.deleted, indexes=indexes(None), columns=rr.Scalars.columns(scalars=flags))
+        add(ENTITY.deleted, None, {_SCALAR: _f64([1.0 if d else 0.0 for d in deleted])})
+    return chunks
+
+
+def _one_frame_chunks(header: FrameHeader, jpeg: bytes | None) -> list[rr_bindings.ChunkInternal]:
+    """The chunks _batch_chunks makes of one frame without a deletion mark, with less Python on the way: every
+    number of the frame packed into one buffer, each array a view into it. The live bridge pays this once per
+    frame, mostly cold: 0.06-0.08 ms less thread CPU a frame than the batch path's 0.7-0.8 ms (50 ms apart, on
+    the 2-core development machine), ~5% of one car's whole cost."""
+    t, wall = header.capture_time, getattr(header, "wall_time", None)
+    timed = math.isfinite(t) and abs(t) < _MAX_DURATION_S
+    wall_ns = round(wall * 1e9) if wall is not None and _placeable_wall(wall) else None
+    values = _series_values(header)
+    present = [i for i, v in enumerate(values) if v is not None]
+    # 8-byte slots: seq, capture ns, wall ns (0 when off that timeline), each value there, the JPEG's offsets
+    slots = struct.pack(
+        f"=3q{len(present)}d2i",
+        header.seq,
+        round(t * 1e9) if timed else 0,
+        wall_ns or 0,
+        *(values[i] for i in present),
+        0,
+        len(jpeg or b""),
+    )
+    buf = pa.py_buffer(slots)
+    index = {TIMELINES.frame: _from_buffers(_I64, 1, [None, buf])}
+    if timed:
+        index[TIMELINES.capture_time] = _from_buffers(_NANOS, 1, [None, buf], offset=1)
+    if wall_ns is not None:
+        index[TIMELINES.wall_time] = _from_buffers(_STAMP, 1, [None, buf], offset=2)
+    chunk = rr_bindings.ChunkInternal.from_columns
+    chunks = []
+    if jpeg:
+        data = _from_buffers(_U8, len(jpeg), [None, pa.py_buffer(jpeg)])
+        offsets_at = 2 * (3 + len(present))  # in int32 elements
+        blob = _from_buffers(_BLOB_TYPE, 1, [None, buf], children=[data], offset=offsets_at)
+        blobs = _from_buffers(_BLOBS_TYPE, 1, [None, _ONE_ROW], children=[blob])
+        chunks.append(chunk(ENTITY.camera, index, {_BLOB: blobs, _MEDIA_TYPE: _JPEG_TYPE}))
+    for slot, i in enumerate(present, start=3):
+        value = _from_buffers(_F64, 1, [None, buf], offset=slot)
+        chunks.append(chunk(_SERIES_ENTITIES[i], index, {_SCALAR: value}))
+    return chunks
+
+
+def _placeable_wall(wall: float) -> bool:
+    """A wall time the timestamp timeline holds (int64 nanoseconds since the epoch: up to the year 2255)."""
+    return math.isfinite(wall) and abs(wall) < _MAX_DURATION_S
+
+
+# What log_frames builds its chunks from: the archetypes' own component descriptors (as rr.Scalars and
+# rr.EncodedImage log them, so a reader sees the same components) and Arrow arrays made straight from packed
+# buffers (`struct.pack`, native byte order as Arrow's; a JPEG's bytes are not copied). A plain array is one
+# component per row (the SDK wraps it); a Blob is itself a list, so its column is wrapped here.
+_SCALAR = rr.Scalars.descriptor_scalars()
+_BLOB = rr.EncodedImage.descriptor_blob()
+_MEDIA_TYPE = rr.EncodedImage.descriptor_media_type()
+_BLOB_TYPE = pa.list_(pa.field("item", pa.uint8(), nullable=False))
+_BLOBS_TYPE = pa.list_(_BLOB_TYPE)
+_JPEG_TYPE = pa.array(["image/jpeg"], pa.string())
+_series_values = operator.attrgetter(*(s.field for s in FRAME_SERIES))  # a frame's series values, in order
+_SERIES_ENTITIES = tuple(s.entity for s in FRAME_SERIES)
+_from_buffers = pa.Array.from_buffers
+
+
+_F64, _I64, _U8, _NANOS, _STAMP = pa.float64(), pa.int64(), pa.uint8(), pa.duration("ns"), pa.timestamp("ns")
+_ONE_ROW = pa.py_buffer(struct.pack("=2i", 0, 1))  # the offsets of a one-row list column
+
+
+def _packed(type_: pa.DataType, code: str, values: Sequence[float] | Sequence[int]) -> pa.Array:
+    """A primitive array of `values`, packed with struct format `code` ('q' int64, 'd' float64)."""
+    data = pa.py_buffer(struct.pack(f"={len(values)}{code}", *values))
+    return _from_buffers(type_, len(values), [None, data])
+
+
+def _f64(values: Sequence[float]) -> pa.Array:
+    return _packed(_F64, "d", values)
+
+
+def _offsets(lengths: Iterable[int]) -> pa.Buffer:
+    ends = [0, *itertools.accumulate(lengths)]
+    return pa.py_buffer(struct.pack(f"={len(ends)}i", *ends))
+
+
+class _Index:
+    """The frames' timeline columns: frame seq; capture time and wall time where every frame has a placeable
+    one (as set_frame_time decides per frame); `columns(keep)` for a subset of the frames."""
+
+    def __init__(self, headers: Sequence[FrameHeader]) -> None:
+        self.seqs = [h.seq for h in headers]
+        times = [h.capture_time for h in headers]
+        self.nanos = (
+            [round(t * 1e9) for t in times]
+            if all(math.isfinite(t) and abs(t) < _MAX_DURATION_S for t in times)
+            else None
+        )
+        walls: list[float | None] = [getattr(h, "wall_time", None) for h in headers]
+        placed = [w for w in walls if w is not None and _placeable_wall(w)]
+        self.wall_nanos = [round(w * 1e9) for w in placed] if len(placed) == len(walls) else None
+        self._all: dict[str, pa.Array] | None = None
+
+    def columns(self, keep: list[int] | None = None) -> dict[str, pa.Array]:
+        if keep is None and self._all is not None:
+            return self._all
+
+        def pick(values: list[int]) -> list[int]:
+            return values if keep is None else [values[i] for i in keep]
+
+        cols = {TIMELINES.frame: _packed(_I64, "q", pick(self.seqs))}
+        if self.nanos is not None:
+            cols[TIMELINES.capture_time] = _packed(_NANOS, "q", pick(self.nanos))
+        if self.wall_nanos is not None:
+            cols[TIMELINES.wall_time] = _packed(_STAMP, "q", pick(self.wall_nanos))
+        if keep is None:
+            self._all = cols
+        return cols
+
+
+def _camera_columns(blobs: Sequence[bytes]) -> dict[rr.ComponentDescriptor, pa.Array]:
+    """EncodedImage columns of JPEGs: one Blob (the bytes as they came, never decoded) and a media type per
+    row."""
+    n = len(blobs)
+    data = blobs[0] if n == 1 else b"".join(blobs)
+    values = _from_buffers(pa.uint8(), len(data), [None, pa.py_buffer(data)])
+    blob = _from_buffers(_BLOB_TYPE, n, [None, _offsets(len(b) for b in blobs)], children=[values])
+    return {
+        _BLOB: _from_buffers(_BLOBS_TYPE, n, [None, _offsets([1] * n)], children=[blob]),
+        _MEDIA_TYPE: _JPEG_TYPE if n == 1 else pa.array(["image/jpeg"] * n, pa.string()),
+    }
 
 
 def event_text(event: Event) -> str:

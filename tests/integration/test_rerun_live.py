@@ -118,9 +118,9 @@ def test_bridge_logs_each_frame_and_event_of_a_car(
 
 
 def test_a_backlog_after_a_lone_frame_keeps_the_frame_order(tmp_path: Path) -> None:
-    """A lone frame is logged row-wise (held in the SDK's batcher up to its 50 ms flush tick), a backlog
-    column-wise (sent straight to the sinks): unless the batcher is flushed in between, the backlog overtakes
-    the frame before it, and the file holds frame 1's rows after frame 40's (seen ~1 run in 8 above)."""
+    """Lone frames and backlogs, one after the other, reach the file in frame order. (When a lone frame went
+    row-wise through the SDK's batcher, held up to its flush tick, and a backlog column-wise straight to the
+    sinks, the backlog overtook the frame before it: frame 1's rows landed after frame 40's.)"""
     from drivelab.core.wire import FrameHeader
     from server.rerun_bridge import RerunBridge
 
@@ -139,6 +139,42 @@ def test_a_backlog_after_a_lone_frame_keeps_the_frame_order(tmp_path: Path) -> N
     contents = read_rrd(tmp_path / "car-o-b.rrd")
     assert [r.times["frame"] for r in contents.temporal["camera"]] == list(range(1, 61))
     assert [r.times["frame"] for r in contents.temporal["steering/applied"]] == list(range(1, 61))
+
+
+def test_frames_offered_while_the_thread_logs_are_each_logged_once(tmp_path: Path) -> None:
+    """Frames (and an event) offered in bursts, some while a round runs, some while it gathers: all are logged
+    without a further wake-up, each frame reaches the file exactly once, in order, and the event sits on the
+    frame it names."""
+    from drivelab.core.events import Event
+    from drivelab.core.wire import FrameHeader
+    from server.rerun_bridge import RerunBridge
+
+    bridge = RerunBridge(None, lambda car_id: None, save_dir=tmp_path)
+    bridge.start()
+    jpeg = _jpeg(1)
+    try:
+        for seq in range(1, 301):
+            header = FrameHeader(seq=seq, capture_time=0.05 * seq, steering=0.1, throttle=0.2, mode="user")
+            bridge.offer_frame("car-b", "b", header, jpeg)
+            if seq == 150:
+                bridge.offer_event(
+                    "car-b", "b", Event(kind=EventKind.NOTE, source=EventSource.OPERATOR, seq=150)
+                )
+            if seq % 7 == 0:
+                time.sleep(0.003 * (seq % 5))  # now inside a round, now inside the gathering wait
+        _wait("every frame logged", lambda: bridge.logged_frames >= 300)  # a lost wake-up stalls here
+    finally:
+        bridge.stop()
+    assert (bridge.logged_frames, bridge.logged_events, bridge.dropped_frames, bridge.failures) == (
+        300,
+        1,
+        0,
+        0,
+    )
+    contents = read_rrd(tmp_path / "car-b-b.rrd")
+    assert [r.times["frame"] for r in contents.temporal["camera"]] == list(range(1, 301))
+    (note,) = contents.texts()
+    assert note.times["frame"] == 150
 
 
 def test_a_stalled_then_absent_viewer_costs_the_car_nothing(

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import rerun as rr
 
 from drivelab.core.events import Event, EventKind, EventSource, StoredEvent
 from drivelab.core.recording import StoredFrame
@@ -103,6 +105,79 @@ def test_stored_frames_are_on_the_wall_time_timeline(tmp_path: Path) -> None:
     assert ENTITY.camera not in got.temporal  # no JPEG given: no image
     (row,) = got.temporal[ENTITY.steering_applied]
     assert row.times == {"frame": 10, "capture_time": pytest.approx(5.0), "wall_time": pytest.approx(1.7e9)}
+
+
+def test_a_batch_with_gaps_reads_back_frame_by_frame(tmp_path: Path) -> None:
+    """log_frames of frames without a JPEG (None or empty), with series missing, with wall times: every row on
+    its own frame; a capture time past the duration timeline's range takes its batch off that timeline."""
+    out = tmp_path / "g.rrd"
+    rec = layout.new_recording(layout.APPLICATION_ID, "rec-3")
+    rec.save(out)
+    headers = [
+        StoredFrame(**h.model_dump(), segment="b", wall_time=1.7e9 + i) for i, h in enumerate(_headers(5))
+    ]
+    layout.log_frames(rec, headers, [JPEG, None, b"", JPEG + b"3", JPEG + b"4"])
+    late = _headers(1)[0].model_copy(update={"seq": 99, "capture_time": 1e11})  # ~3,170 years of car clock
+    layout.log_frames(rec, [headers[0].model_copy(update={"seq": 98}), late])
+    rec.disconnect()
+
+    assert rrd_verify(out).returncode == 0
+    got = read_rrd(out)
+    camera = got.temporal[ENTITY.camera]
+    assert [(r.times["frame"], bytes(r.values["EncodedImage:blob"][0])) for r in camera] == [
+        (10, JPEG),
+        (13, JPEG + b"3"),
+        (14, JPEG + b"4"),
+    ]
+    assert all(r.values["EncodedImage:media_type"] == ["image/jpeg"] for r in camera)
+    assert camera[1].times == {
+        "frame": 13,
+        "capture_time": pytest.approx(5.15),
+        "wall_time": pytest.approx(1.7e9 + 3),
+    }
+    assert got.series(ENTITY.steering_pilot) == [(10, 0.0), (12, 0.02), (14, 0.04), (98, 0.0), (99, 0.0)]
+    rows = {r.times["frame"]: r.times for r in got.temporal[ENTITY.steering_applied]}
+    assert sorted(rows) == [10, 11, 12, 13, 14, 98, 99]
+    assert rows[11]["wall_time"] == pytest.approx(1.7e9 + 1)
+    assert rows[98] == {"frame": 98} and rows[99] == {"frame": 99}  # neither timeline fits the whole batch
+    with pytest.raises(ValueError, match="2 JPEGs for 5 frames"):
+        layout.log_frames(rec, headers, [JPEG, JPEG])
+
+
+def test_frames_one_at_a_time_read_back_as_the_batch(tmp_path: Path) -> None:
+    """The live path (one frame, no deletion mark: log_frame's own branch) logs what log_frames logs of the
+    whole batch, row for row; a capture time past the duration timeline's range leaves that frame off it."""
+    headers: list[FrameHeader] = [
+        StoredFrame(**h.model_dump(), segment="b", wall_time=1.7e9 + i) for i, h in enumerate(_headers(3))
+    ]
+    headers += _headers(5)[3:]  # live headers: no wall time
+    jpegs = [JPEG, None, b"", JPEG + b"3", JPEG + b"4"]
+
+    def logged(name: str, log: Callable[[rr.RecordingStream], None]) -> dict[str, list[tuple[object, ...]]]:
+        out = tmp_path / f"{name}.rrd"
+        rec = layout.new_recording(layout.APPLICATION_ID, name)
+        rec.save(out)
+        log(rec)
+        rec.disconnect()
+        rows = read_rrd(out).temporal
+        return {e: sorted((sorted(r.times.items()), sorted(r.values.items())) for r in rows[e]) for e in rows}
+
+    def one_by_one(rec: rr.RecordingStream) -> None:
+        for h, j in zip(headers, jpegs, strict=True):
+            layout.log_frame(rec, h, j)
+
+    def batches(rec: rr.RecordingStream) -> None:  # stored frames and live ones: their timelines differ
+        layout.log_frames(rec, headers[:3], jpegs[:3])
+        layout.log_frames(rec, headers[3:], jpegs[3:])
+
+    single, batched = logged("single", one_by_one), logged("batched", batches)
+    assert single == batched
+    assert sorted(single) == sorted(
+        [ENTITY.camera, *(s.entity for s in FRAME_SERIES if s.field != "pilot_throttle")]
+    )
+    late = _headers(1)[0].model_copy(update={"capture_time": 1e11})
+    got = logged("late", lambda rec: layout.log_frame(rec, late, JPEG))
+    assert [times for times, _ in got[ENTITY.camera]] == [[("frame", 10)]]
 
 
 def test_markdown_table_escapes_cells() -> None:
