@@ -141,7 +141,9 @@ def test_car_with_a_wrong_token_never_moves(live_server: Any) -> None:
     ) as agent:
         wait_until(lambda: len(backend.applied) >= 10, what="ten drive-loop steps")
         time.sleep(0.3)
-        assert agent.link.stats.connects == 0
+        # The server accepts the socket, then closes it for the token: a loaded machine may let the car send
+        # its hello (and count a connect) before it reads the close, but the server never serves it.
+        assert agent.link.last_heartbeat is None
         with backend.lock:
             assert all(c == STOP for _, c in backend.applied)
     assert car_public(live_server.base_url, live_server.headers, "car-x") is None
