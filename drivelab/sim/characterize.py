@@ -42,11 +42,6 @@ def _hits(result: DriveResult) -> int:
     return sum(isinstance(e, InfractionEvent) for e in result.infractions)
 
 
-def _flying(result: DriveResult) -> list[float]:
-    times = result.lap_times
-    return times[1:] if len(times) > 1 else times  # lap 1 is a standing start
-
-
 # --- capability ---------------------------------------------------------------------------------------------
 # Aggressive plans: the profile teacher at corner budgets of 57-79 % of the tyres' mu*g (8.8 m/s^2), a 4 m/s
 # cap the straights never reach, firm braking.
@@ -87,7 +82,7 @@ def capability_lap(
     tried: list[dict[str, Any]] = []
     for plan in plans:
         result = drive_laps(laps, config=cfg, plan=plan, predictive=predictive)
-        flying = _flying(result)
+        flying = result.flying_lap_times
         mean = float(np.mean(flying)) if flying and result.completed else math.inf
         hits = _hits(result)
         tried.append({"plan": asdict(plan), "lap_time_s": round(mean, 3), "hits": hits})
@@ -318,6 +313,6 @@ def dt_convergence(
                 plan=setting.plan,
                 delay=DelayConfig(compute="nominal", artificial_delay_s=setting.delay_s),
             )
-            flying = _flying(result)
+            flying = result.flying_lap_times
             rows.append(ConvergenceRow(setting.name, dt, round(float(np.mean(flying)), 3), _hits(result)))
     return rows

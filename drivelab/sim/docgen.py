@@ -56,11 +56,6 @@ def _f(x: float, digits: int = 2) -> str:
     return "∞" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def _flying(result: object) -> list[float]:
-    times = [lap.lap_time for lap in result.laps]  # type: ignore[attr-defined]
-    return times[1:] if len(times) > 1 else times
-
-
 # --- cheap blocks: computed from the code, no driving -------------------------------------------------------
 def _field_comments() -> dict[str, str]:
     """Each CarParams field's trailing comment in physics.py (its source and range)."""
@@ -158,14 +153,14 @@ def regimes_block() -> str:
     rows = []
     for name, plan in REGIMES.items():
         clean = drive_laps(10, config=SimConfig(variance=LabVariance.none()), plan=plan)
-        mean_clean = statistics.fmean(_flying(clean))
+        mean_clean = statistics.fmean(clean.flying_lap_times)
         laps: list[float] = []
         within: list[float] = []
         hits = 0
         for seed in VARIANCE_SEEDS:
             r = drive_laps(6, config=SimConfig(seed=seed), plan=plan)
-            laps += _flying(r)
-            within.append(statistics.stdev(_flying(r)))
+            laps += r.flying_lap_times
+            within.append(statistics.stdev(r.flying_lap_times))
             hits += len(r.infractions)
         paper_mean, paper_sd = PAPER_LAPS[name]
         kind = f"{plan.speed:g} m/s " + ("profile" if plan.profile else "constant")

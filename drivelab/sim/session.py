@@ -47,9 +47,14 @@ class DriveResult:
     def lap_times(self) -> list[float]:
         return [lap.lap_time for lap in self.laps]
 
-    def to_dict(self) -> dict[str, Any]:
+    @property
+    def flying_lap_times(self) -> list[float]:
+        """Lap times from lap 2 on (lap 1 is a standing start); lap 1 alone when it is the only one."""
         times = self.lap_times
-        flying = times[1:] if len(times) > 1 else times  # lap 1 is a standing start
+        return times[1:] if len(times) > 1 else times
+
+    def to_dict(self) -> dict[str, Any]:
+        flying = self.flying_lap_times
         return {
             "laps": [
                 {"lap": e.lap, "lap_time_s": round(e.lap_time, 3), "infractions": e.infractions}
