@@ -39,7 +39,7 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium' (browser tests need it)"; exit 1; fi; }
 
-PY_DIRS := drivelab car_agent server trainer tests benchmarks
+PY_DIRS := drivelab car_agent server trainer study tests benchmarks
 
 # donkeycar's own tub reader checks our tub export; its wheel pins numpy<2, so it is fetched without
 # dependencies and the test loads only its tub modules.

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "server.cli",
     "server.models_cli",  # `drivelab models`: the model registry of a running server, over REST
     "trainer.cli",
+    "study.cli",  # `drivelab study speed|delay`: the paper's studies (needs the trainer extra)
     "drivelab.repair_cli",
     "drivelab.viz.cli",  # adds `rrd` only where rerun is installed
 )

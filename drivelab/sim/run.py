@@ -60,6 +60,7 @@ from drivelab.core.runs import (
     results_from_events,
 )
 from drivelab.sim.config import SimConfig
+from drivelab.sim.physics import CarParams
 from drivelab.sim.record import DriveControl, RecordPlan, RecordProgress, RecordResult, record_session
 from drivelab.sim.teacher import SpeedPlan
 from drivelab.sim.tracks import BUILTIN_TRACKS, get_track
@@ -209,11 +210,14 @@ def run_headless(
     jpeg_quality: int = 90,
     sync_every: int = 500,
     law: PaceLaw | None = None,
+    car: CarParams | None = None,
 ) -> RunResult:
     """Drive `spec` on the simulated car in virtual time into a new session of `sessions_dir`; its result.
 
     `stop` ends the run early (the result says completed False); `on_progress` is called after each
-    crossing and every 200 frames. Raises RunSpecError, RecordError or SimError (module docstring)."""
+    crossing and every 200 frames. `car` replaces the default car (a study's noise-injected servo for recovery
+    data); the spec's lab variance still draws on top of it. Raises RunSpecError, RecordError or SimError
+    (module docstring)."""
     track = _check(spec, model)
     law = law or PaceLaw()
     speed = spec.speed
@@ -311,7 +315,9 @@ def run_headless(
     record_session(
         sessions_dir,
         plan,
-        config=SimConfig(track=track, seed=spec.seed, variance=parse_variance(spec.variance)),
+        config=SimConfig(
+            track=track, seed=spec.seed, variance=parse_variance(spec.variance), car=car or CarParams()
+        ),
         speed=plan_speed,
         delay=delay,
         predictive=isinstance(spec.pilot, TeacherPilot) and spec.pilot.predictive,

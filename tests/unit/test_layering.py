@@ -30,7 +30,7 @@ import pytest
 from tests.extras import laptop_only_imports
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("drivelab", "car_agent", "server", "trainer")  # what pyproject.toml ships
+PACKAGES = ("drivelab", "car_agent", "server", "trainer", "study")  # what pyproject.toml ships
 HEAVY = laptop_only_imports()  # never on a car-only install: what only the laptop extras bring
 
 
@@ -378,6 +378,7 @@ COMPOSITION_ROOTS = (
     "server.cli",
     "server.models_cli",
     "trainer.cli",
+    "study.cli",
     "drivelab.viz.cli",
 )
 
@@ -387,12 +388,12 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
     # The shared core: what the car, the server and the trainer all speak. It sits below everything.
     (
         "drivelab.core",
-        ("car_agent", "server", "trainer", "drivelab.sim", "drivelab.viz", "drivelab.cli", *HEAVY),
+        ("car_agent", "server", "trainer", "study", "drivelab.sim", "drivelab.viz", "drivelab.cli", *HEAVY),
         (),
     ),
     (
         "drivelab.sim",
-        ("car_agent", "server", "trainer", "drivelab.viz", "drivelab.cli", *HEAVY),
+        ("car_agent", "server", "trainer", "study", "drivelab.viz", "drivelab.cli", *HEAVY),
         (
             # Batch laps (`drive_laps`, `drivelab sim drive`) run through the car's own drive loop and its
             # delay pipeline, so the simulator measures the loop a real car runs, not a copy of it.
@@ -414,7 +415,7 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
     ),
     (
         "car_agent",
-        ("server", "trainer", "drivelab.sim", "drivelab.viz", "drivelab.cli", *HEAVY),
+        ("server", "trainer", "study", "drivelab.sim", "drivelab.viz", "drivelab.cli", *HEAVY),
         (
             # The car process's composition root builds the simulated car for `--backend sim`; lazily, so
             # `drivelab car --backend donkey` never loads the simulator (numpy, OpenCV rendering).
@@ -422,20 +423,31 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
         ),
     ),
     # The server starts training as a subprocess (no torch here) and speaks to cars only over the wire.
-    ("server", ("trainer", "car_agent", "drivelab.sim", "drivelab.cli", "torch"), ()),
-    # The trainer reads recordings from disk; it never calls the server.
-    ("trainer", ("server", "drivelab.cli"), ()),
+    (
+        "server",
+        ("trainer", "study", "car_agent", "drivelab.sim", "drivelab.cli", "torch"),
+        (
+            # A study job's config is validated before it is queued (a 422 naming the field) and names its
+            # folder: study.config is pydantic and drivelab.core only; the study itself runs as a subprocess.
+            Allow("server.study_job", "study.config", lazy_only=False),
+        ),
+    ),
+    # The trainer reads recordings from disk; it never calls the server (and knows no study).
+    ("trainer", ("server", "study", "drivelab.cli"), ()),
+    # A study composes the simulator (collection, on-policy runs) and the trainer; the server runs it as a
+    # subprocess and never the other way round.
+    ("study", ("server", "drivelab.cli"), ()),
     # The command line: each package's `cli` module, imported lazily by name, and nothing else of theirs.
     (
         "drivelab.cli",
-        ("car_agent", "server", "trainer", "drivelab.sim", "drivelab.viz", *HEAVY),
+        ("car_agent", "server", "trainer", "study", "drivelab.sim", "drivelab.viz", *HEAVY),
         tuple(Allow("drivelab.cli", root, lazy_only=True) for root in COMPOSITION_ROOTS),
     ),
     # Rerun views (layout, .rrd export, replay): laptop-only, so it may import rerun, and of this project only
     # the core; the server and the trainer may import it, the car and the simulator never do (rules above).
     (
         "drivelab.viz",
-        ("car_agent", "server", "trainer", "drivelab.sim", "drivelab.cli", *VIZ_HEAVY),
+        ("car_agent", "server", "trainer", "study", "drivelab.sim", "drivelab.cli", *VIZ_HEAVY),
         (),
     ),
     # The typed REST client: a script's view of the server over HTTP only. httpx is its one laptop-only
@@ -447,6 +459,7 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
             "car_agent",
             "server",
             "trainer",
+            "study",
             "drivelab.sim",
             "drivelab.viz",
             "drivelab.cli",
@@ -455,7 +468,7 @@ RULES: tuple[tuple[str, tuple[str, ...], tuple[Allow, ...]], ...] = (
         (),
     ),
     # `drivelab/__init__.py` and `python -m drivelab`: only the command line.
-    ("drivelab", ("car_agent", "server", "trainer", "drivelab.sim", *HEAVY), ()),
+    ("drivelab", ("car_agent", "server", "trainer", "study", "drivelab.sim", *HEAVY), ()),
 )
 
 
