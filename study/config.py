@@ -227,23 +227,34 @@ def load_config(path: str | Path) -> StudyConfig:
 def quick_config(kind: str) -> StudyConfig:
     """The small config of ``--quick``: every step and table of the full study, on tiny data."""
     if kind == "speed":
+        # The simulator's expert drives the collection: a teacher model good enough to drive the fast speed
+        # takes more data and epochs than ten minutes allow (at 3 x 1,200 frames and 8 epochs it hit the wall
+        # 25 times in 5 fast laps, and cleaning left 52 of 2,278 frames). Single-frame input 61 rows (crop 59,
+        # the closest valid padding allows to the paper's 60): 2.7x faster to train than the whole frame.
+        # Batches of 32: the single-frame net sits at the label mean for its first ~100-200 steps, which
+        # 8 epochs of batches of 128 on ~1,000 samples never got past (val MAE = the mean's).
         return SpeedStudyConfig(
-            teacher_model=TeacherModelSettings(speeds_m_s=[0.6, 0.9, 1.2], frames_per_speed=700),
+            driver="expert",
+            teacher_model=TeacherModelSettings(speeds_m_s=[0.6, 0.9, 1.2], frames_per_speed=1200),
             speeds={
                 "slow": SpeedRegime(lap_time_s=24.25, lap_time_sd_s=1.9, frames=1000),
                 "fast": SpeedRegime(lap_time_s=14.85, lap_time_sd_s=0.8, frames=1000),
             },
             folds=5,
             periods=2,
+            crop_top={"linear": 59, "conv3d": 60},
             onpolicy_laps=2,
-            train=TrainSettings(max_epochs=2, patience=1),
+            train=TrainSettings(max_epochs=10, patience=5, batch_size=32),
         )
     if kind == "delay":
+        # measured: on 2,500 frames a model leaves the predict-the-mean plateau after some hundreds of
+        # updates (batches of 16, 6 epochs; patience = epochs, so it never stops on the plateau); coarse
+        # search steps, few laps
         return DelayStudyConfig(
-            train_frames=1500,
-            test_frames=400,
-            search=SearchSettings(start=0.4, step=0.1, laps_per_step=1, final_laps=2),
-            train=TrainSettings(max_epochs=3, patience=1),
+            train_frames=2500,
+            test_frames=600,
+            search=SearchSettings(start=0.3, step=0.1, laps_per_step=1, final_laps=2),
+            train=TrainSettings(max_epochs=6, patience=6, batch_size=16),
         )
     raise StudyConfigError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
 

@@ -124,6 +124,8 @@ def write_report(report: Report, out_dir: str | Path, config: dict[str, Any]) ->
                 "ours": s.ours.to_json() if s.ours is not None else None,
                 "paper": s.paper.to_json() if s.paper is not None else None,
                 "plots": s.plots,
+                "text": s.text,  # Markdown: how it was measured (the dashboard shows it beside the tables)
+                "extra": [{"name": stem, **t.to_json()} for stem, t in s.extra],
             }
             for s in report.sections
         ],
