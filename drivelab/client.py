@@ -21,6 +21,7 @@ that `tests/unit/test_client_openapi.py` checks against the server's OpenAPI doc
     ├── TimeoutError                   a wait_* helper's deadline passed (also builtins.TimeoutError); .last
     ├── JobFailed                      a waited job ended failed or cancelled; .job
     ├── RunFailed                      a waited run or search ended failed or cancelled; .run
+    ├── StudyFailed                    a waited study ended failed or stopped; .study
     └── ApiError                       an error answer: .status, .detail, .errors, .command_id (ErrorPublic)
         ├── InvalidRequest             400, 413, 422 (.errors: each fault of a 422)
         ├── Unauthorized               401: no or a wrong operator token
@@ -142,6 +143,14 @@ class RunFailed(ClientError):
     def __init__(self, run: Any, message: str) -> None:
         super().__init__(message)
         self.run = run
+
+
+class StudyFailed(ClientError):
+    """A waited study ended failed or stopped (cancelled: what finished is cached); `study` is its state."""
+
+    def __init__(self, study: StudyPublic) -> None:
+        super().__init__(f"study {study.job_id} {study.state}: {study.error}")
+        self.study = study
 
 
 # Status codes to exceptions; the most specific match wins (5xx without an entry: ServerError, else ApiError).
@@ -574,6 +583,116 @@ class SearchPublic(_Public):
         return self.status in RUN_DONE
 
 
+class StudyStage(_Public):
+    """One stage of a study: its steps done (cached or computed) of total."""
+
+    name: str
+    total: int
+    done: int
+    cached: int
+    computed: int
+    failed: int
+    skipped: int
+    mean_step_s: float | None
+    eta_s: float | None
+
+
+class StudyProgress(_Public):
+    phase: Literal["queued", "starting", "running", "stopping", "finished"]
+    executor: str | None = None
+    stages: list[StudyStage] = []
+    steps_total: int | None = None
+    steps_done: int | None = None
+    steps_cached: int | None = None
+    steps_computed: int | None = None
+    steps_failed: int | None = None
+    last_step: str | None = None
+    elapsed_s: float | None = None
+    eta_s: float | None = None
+
+
+class StudyFinding(_Public):
+    """A finding of the paper, checked here: `holds` None when the data cannot say."""
+
+    claim: str
+    holds: bool | None
+    verdict: Literal["holds", "does not hold", "undecided"]
+    detail: str
+
+
+class StudyResult(_Public):
+    """A finished study: where its report is, the findings, and what this run computed."""
+
+    folder: str
+    report_dir: str
+    report_url: str
+    findings: list[StudyFinding]
+    steps_cached: int
+    steps_computed: int
+    wall_s: float
+
+
+STUDY_DONE = ("succeeded", "stopped", "failed")
+
+
+class StudyPublic(_Public):
+    """A study job (`drivelab study` on the server): state, per-stage progress, and its findings once done."""
+
+    job_id: str
+    kind: Literal["speed", "delay"]
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    state: Literal["queued", "running", "stopping", "succeeded", "stopped", "failed"]
+    name: str
+    params: dict[str, Any]
+    config: dict[str, Any]
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    queue_position: int | None
+    progress: StudyProgress
+    result: StudyResult | None
+    error: str | None
+    exit_code: int | None
+
+    @property
+    def done(self) -> bool:
+        return self.state in STUDY_DONE
+
+
+class StudyTable(_Public):
+    title: str
+    columns: list[str]
+    rows: list[dict[str, Any]]
+
+
+class StudyDetailTable(StudyTable):
+    name: str
+
+
+class StudySection(_Public):
+    """One of the paper's tables reproduced: ours beside the paper's, its plots (Client.study_plot), how it
+    was measured (Markdown) and its detail tables."""
+
+    name: str
+    title: str
+    ours: StudyTable | None
+    paper: StudyTable | None
+    plots: list[str]
+    text: str = ""
+    extra: list[StudyDetailTable] = []
+
+
+class StudyReport(_Public):
+    """A finished study's report (its report.json)."""
+
+    kind: str
+    title: str
+    summary: str
+    findings: list[StudyFinding]
+    sections: list[StudySection]
+    data: dict[str, Any]
+
+
 JOB_DONE = ("succeeded", "failed", "cancelled")
 # A job's progress and result by its kind (their fields overlap, so a union alone would guess).
 JOB_KINDS: dict[str, tuple[type[BaseModel], type[BaseModel]]] = {
@@ -582,23 +701,26 @@ JOB_KINDS: dict[str, tuple[type[BaseModel], type[BaseModel]]] = {
     "replay": (ReplayJobProgress, ReplayJobResult),
     "run": (RunProgress, RunResult),
     "search": (SearchProgress, SearchResult),
+    "study": (StudyProgress, StudyResult),
 }
 
 
 class JobPublic(_Public):
-    """A background job (training, headless recording, replay, headless run or search); `params`: its
+    """A background job (training, headless recording, replay, headless run, search or study); `params`: its
     request as the server resolved it."""
 
     job_id: str
-    kind: Literal["train", "record", "replay", "run", "search"]
+    kind: Literal["train", "record", "replay", "run", "search", "study"]
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
     params: dict[str, Any]
     created_at: float
     started_at: float | None
     finished_at: float | None
     queue_position: int | None
-    progress: JobProgress | RecordJobProgress | ReplayJobProgress | RunProgress | SearchProgress
-    result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | None
+    progress: (
+        JobProgress | RecordJobProgress | ReplayJobProgress | RunProgress | SearchProgress | StudyProgress
+    )
+    result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | StudyResult | None
     error: str | None
     exit_code: int | None
 
@@ -1238,6 +1360,58 @@ class Client:
         found = _poll_done(lambda: self.search(search_id), f"search {search_id}", timeout, poll, on_poll)
         if check and found.status != "succeeded":
             raise RunFailed(found, f"search {search_id} {found.status}: {found.error}")
+        return found
+
+    # ---- the paper's studies (docs/studies.md) ----
+
+    def start_study(
+        self,
+        kind: Literal["speed", "delay"],
+        *,
+        quick: bool = False,
+        config: Mapping[str, Any] | None = None,
+        scale: float | None = None,
+        workers: int | None = None,
+    ) -> StudyPublic:
+        """Start `drivelab study KIND` on the server: the paper's config, the quick one, or `config` (a whole
+        study config), `scale`d. The same study started again resumes from its cache. Conflict while another
+        study is queued or running; InvalidRequest naming a config field that does not validate."""
+        body: dict[str, Any] = {"kind": kind, "quick": quick}
+        body |= _drop_none(config=dict(config) if config is not None else None, scale=scale, workers=workers)
+        return self._post("/api/studies", StudyPublic, body)
+
+    def studies(self) -> list[StudyPublic]:
+        """Every study job, newest first."""
+        return self._get("/api/studies", list[StudyPublic])
+
+    def study(self, job_id: str) -> StudyPublic:
+        return self._get(f"/api/studies/{_q(job_id)}", StudyPublic)
+
+    def cancel_study(self, job_id: str) -> StudyPublic:
+        """Stop a study (it ends `stopped`; what finished stays cached); Conflict once it has ended."""
+        return self._post(f"/api/studies/{_q(job_id)}/cancel", StudyPublic)
+
+    def study_report(self, job_id: str) -> StudyReport:
+        """A succeeded study's report: findings, and each table beside the paper's (Conflict before)."""
+        return self._get(f"/api/studies/{_q(job_id)}/report", StudyReport)
+
+    def study_plot(self, job_id: str, name: str) -> bytes:
+        """One plot of a succeeded study's report (PNG bytes), by a name its sections list."""
+        return self.request("GET", f"/api/studies/{_q(job_id)}/plots/{_q(name)}").content
+
+    def wait_study(
+        self,
+        job_id: str,
+        *,
+        timeout: float = 24 * 3600.0,
+        poll: float = 2.0,
+        check: bool = True,
+        on_poll: Callable[[StudyPublic], None] | None = None,
+    ) -> StudyPublic:
+        """Wait until the study has ended; StudyFailed when it failed or was stopped (unless not `check`)."""
+        found = _poll_done(lambda: self.study(job_id), f"study {job_id}", timeout, poll, on_poll)
+        if check and found.state != "succeeded":
+            raise StudyFailed(found)
         return found
 
 

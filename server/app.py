@@ -20,6 +20,7 @@ from server.api.routes import models as model_routes
 from server.api.routes import replays as replay_routes
 from server.api.routes import rerun as rerun_routes
 from server.api.routes import runs as run_routes
+from server.api.routes import studies as study_routes
 from server.auth import TokenStore, is_weak
 from server.car_socket import car_endpoint
 from server.commands import CommandLog
@@ -211,6 +212,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(run_routes.router)
     app.include_router(replay_routes.router)
+    app.include_router(study_routes.router)
     app.include_router(model_routes.router)
     app.include_router(rerun_export.router)
     app.include_router(rerun_routes.router)

@@ -1,4 +1,4 @@
-"""Background jobs: a FIFO queue of subprocesses, N at a time (default one), of five kinds.
+"""Background jobs: a FIFO queue of subprocesses, N at a time (default one), of six kinds.
 
 - `train`: `drivelab train` on recorded sessions (server/training_job.py); the result is the run folder,
   checked with `drivelab.core.artifact.read_artifact` (standard library only) and registered as a model
@@ -10,6 +10,9 @@
 - `run` / `search`: `drivelab run` / `drivelab search`, a headless evaluation run or fastest-safe-lap search
   (server/run_job.py) of a row of the runs table; its sessions are registered and its result stored in
   that row when the process ends, whatever the outcome (docs/runs-api.md).
+- `study`: `drivelab study speed|delay` into its study folder (server/study_job.py); the result is the
+  report's findings, the report itself served from the folder (GET /api/studies/{id}/report). Cancel sends
+  SIGTERM to the study's own process only, which stops its workers and exits (what finished stays cached).
 
 Each job runs as its own process group (`start_new_session`), so cancel terminates it and any child it
 started; a waiter thread per running job records the outcome in the jobs table. The server never imports
@@ -61,6 +64,8 @@ from server.run_job import (
     write_spec,
 )
 from server.run_models import RunJobParams
+from server.study_job import STUDY, study_argv, study_outcome, study_parts
+from server.study_models import StudyCreate, StudyResult
 from server.training_job import (
     PROGRESS_FILE,
     STDERR_FILE,
@@ -169,6 +174,16 @@ class JobManager:
             run_dir = str(self.data_dir / "sessions" / stored["session_id"])
         return self._queue_job(job_id, kind, stored, run_dir)
 
+    def submit_study(self, stored: dict[str, Any], folder: Path) -> JobRow:
+        """Queue a study (server/study_job.py:start_study checks one at a time); its run_dir is the study
+        folder."""
+        return self._queue_job(_job_id(), STUDY, stored, str(folder))
+
+    def is_cancelling(self, job_id: str) -> bool:
+        """Cancel was asked and the job's process has not ended yet."""
+        with self._lock:
+            return job_id in self._cancelling
+
     def progress_path(self, row: JobRow) -> Path:
         """The job's progress JSONL file."""
         return Path(row.job_dir) / PROGRESS_FILE
@@ -201,7 +216,7 @@ class JobManager:
             if proc is None:
                 raise JobNotActive(f"job {job_id} is already {row.status}")
             self._cancelling.add(job_id)
-            _signal_group(proc, signal.SIGTERM)
+            _terminate(proc, row.kind)
         killer = threading.Timer(self.cancel_grace_s, _signal_group, (proc, signal.SIGKILL))
         killer.daemon = True  # a pending SIGKILL must not hold the server's exit (close() kills anyway)
         killer.start()
@@ -217,10 +232,12 @@ class JobManager:
         """Stop every running job (they are marked failed: the server stopped); queued ones stay queued."""
         with self._lock:
             self._closing = True
-            procs = list(self._procs.values())
+            running = list(self._procs.items())
             waiters = list(self._waiters.values())
-        for proc in procs:
-            _signal_group(proc, signal.SIGTERM)
+        procs = [proc for _, proc in running]
+        for job_id, proc in running:
+            row = self.db.get_job(job_id)
+            _terminate(proc, row.kind if row is not None else "")
         deadline = time.monotonic() + self.cancel_grace_s
         for proc, waiter in zip(procs, waiters, strict=True):
             waiter.join(max(0.0, deadline - time.monotonic()))
@@ -235,13 +252,19 @@ class JobManager:
         progress_path, queued = Path(row.job_dir) / PROGRESS_FILE, row.status == QUEUED
         with self._lock:
             position = self._queue.index(row.id) if row.id in self._queue else None
-        params: TrainJobCreate | RecordJobCreate | ReplayJobCreate | RunJobParams
-        result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | None = None
-        if row.kind in (RUN, SEARCH):
+        params: TrainJobCreate | RecordJobCreate | ReplayJobCreate | RunJobParams | StudyCreate
+        result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | StudyResult | None
+        result = None
+        if row.kind == STUDY:
+            with self._lock:
+                cancelling = row.id in self._cancelling
+            params, study_progress, result = study_parts(row, queued=queued, cancelling=cancelling)
+            progress: Any = study_progress
+        elif row.kind in (RUN, SEARCH):
             run_params = RunJobParams.model_validate(stored["request"])
             params, spec, run = run_params, run_params.spec, self.db.get_run(run_params.run_id)
             if isinstance(spec, RunSpec):
-                progress: Any = read_run_progress(progress_path, spec.laps, queued=queued)
+                progress = read_run_progress(progress_path, spec.laps, queued=queued)
             else:
                 progress = read_search_progress(progress_path, spec, queued=queued).progress
             if row.status == SUCCEEDED and run is not None and run.result is not None:
@@ -316,6 +339,8 @@ class JobManager:
                 row.kind, spec_path, sessions, progress, session_id=stored.get("session_id"),
                 model_dir=stored["model_dir"],
             )  # fmt: skip
+        if row.kind == STUDY:
+            return study_argv(Path(row.job_dir), stored, Path(row.run_dir), progress)
         if row.kind == REPLAY:
             replay = ReplayJobCreate.model_validate(stored["request"])
             return replay_argv(
@@ -384,6 +409,10 @@ class JobManager:
             return
         if row.kind in (RUN, SEARCH):
             self._run_job_outcome(row, rc, cancelled=cancelled, closing=closing)
+            return
+        if row.kind == STUDY:
+            self._set(job_id, **study_outcome(row, rc, cancelled=cancelled, closing=closing))
+            log.info("job %s (study) finished with exit code %d", job_id, rc)
             return
         if cancelled:
             self._set(
@@ -543,6 +572,16 @@ def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
     if proc.poll() is None:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(proc.pid, sig)
+
+
+def _terminate(proc: subprocess.Popen[bytes], kind: str) -> None:
+    """Ask a job's process to stop: SIGTERM to its process group; a study's to its own process only, which
+    stops its workers itself (on a signal of their own they would die mid-step, reported as failed steps)."""
+    if kind != STUDY:
+        _signal_group(proc, signal.SIGTERM)
+    elif proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
 
 
 def _kill_stale(row: JobRow) -> None:

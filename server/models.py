@@ -32,6 +32,7 @@ from server.commands import CommandRecord
 from server.db import SessionRow
 from server.replay_models import ReplayJobCreate, ReplayJobProgress, ReplayJobResult
 from server.run_models import RunJobParams, RunProgress, SearchProgress
+from server.study_models import StudyCreate, StudyProgress, StudyResult
 
 if TYPE_CHECKING:
     from server.hub import CarHub, CarLink
@@ -541,15 +542,17 @@ class JobPublic(BaseModel):
     """A background job as the REST API and the dashboard see it."""
 
     job_id: str
-    kind: Literal["train", "record", "replay", "run", "search"]
+    kind: Literal["train", "record", "replay", "run", "search", "study"]
     status: JobStatus
-    params: TrainJobCreate | RecordJobCreate | ReplayJobCreate | RunJobParams
+    params: TrainJobCreate | RecordJobCreate | ReplayJobCreate | RunJobParams | StudyCreate
     created_at: float
     started_at: float | None
     finished_at: float | None
     queue_position: int | None  # 0 = next to start; null unless queued
-    progress: JobProgress | RecordJobProgress | ReplayJobProgress | RunProgress | SearchProgress
-    result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | None
+    progress: (
+        JobProgress | RecordJobProgress | ReplayJobProgress | RunProgress | SearchProgress | StudyProgress
+    )
+    result: JobResult | RecordJobResult | ReplayJobResult | RunResult | SearchResult | StudyResult | None
     error: str | None
     exit_code: int | None
 

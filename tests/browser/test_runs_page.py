@@ -49,7 +49,7 @@ def open_runs(page: Any, stack: LiveStack) -> None:
     page.goto(f"{stack.base_url}/runs.html#token={stack.operator_token}")
     nav = page.get_by_role("navigation", name="Pages")
     expect(nav.get_by_role("link", name="Runs")).to_have_attribute("aria-current", "page")
-    expect(nav.get_by_role("link")).to_have_text(["Cars", "Sessions", "Models", "Runs"])
+    expect(nav.get_by_role("link")).to_have_text(["Cars", "Sessions", "Models", "Runs", "Studies"])
 
 
 def test_a_run_started_from_the_page_shows_its_results(page: Any, stack: LiveStack) -> None:

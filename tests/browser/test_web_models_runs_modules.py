@@ -188,5 +188,6 @@ def test_the_nav_marks_the_current_page(modules: Any) -> None:
         ["Sessions", "sessions.html", None],
         ["Models", "models.html", None],
         ["Runs", "runs.html", "page"],
+        ["Studies", "studies.html", None],
     ]
     assert out["refused"] == "topbar: unknown current page nope"

@@ -70,6 +70,15 @@ SCHEMAS: dict[type[BaseModel], str] = {
     c.RunDeleted: "RunDeleted",
     c.SearchProgress: "SearchProgress",
     c.SearchPublic: "SearchPublic",
+    c.StudyStage: "StudyStage",
+    c.StudyProgress: "StudyProgress",
+    c.StudyFinding: "StudyFinding",
+    c.StudyResult: "StudyResult",
+    c.StudyPublic: "StudyPublic",
+    c.StudyTable: "StudyTable",
+    c.StudyDetailTable: "StudyDetailTable",
+    c.StudySection: "StudySection",
+    c.StudyReport: "StudyReport",
     # shared through drivelab.core: the server serves these very classes; checked all the same
     CarPublic: "CarPublic",
     TargetPublic: "TargetPublic",
@@ -141,6 +150,11 @@ ROUTES: dict[tuple[str, str, str], Any] = {
     ("get", "/api/runs/search/{search_id}", "200"): c.SearchPublic,
     ("post", "/api/runs/search/{search_id}/cancel", "200"): c.SearchPublic,
     ("delete", "/api/runs/search/{search_id}", "200"): c.RunDeleted,
+    ("post", "/api/studies", "201"): c.StudyPublic,
+    ("get", "/api/studies", "200"): list[c.StudyPublic],
+    ("get", "/api/studies/{job_id}", "200"): c.StudyPublic,
+    ("post", "/api/studies/{job_id}/cancel", "200"): c.StudyPublic,
+    ("get", "/api/studies/{job_id}/report", "200"): c.StudyReport,
 }
 
 # request helper -> (the body's component schema, keyword arguments that are not body fields)
@@ -153,6 +167,7 @@ REQUESTS: dict[str, tuple[str, set[str]]] = {
     "push_model": ("ModelPush", {"car_id", "wait", "timeout"}),
     "start_run": ("RunCreate", set()),
     "start_search": ("SearchCreate", set()),
+    "start_study": ("StudyCreate", {"kind"}),
 }
 # a helper's argument named otherwise than the body field it fills
 RENAMED = {"register_model": {"run_dir": "path"}}

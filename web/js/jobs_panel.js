@@ -21,6 +21,7 @@ export function formatProgress(job) {
   const p = job.progress || {};
   if (job.status === "queued") return job.queue_position === null ? "queued" : `queued (#${job.queue_position + 1})`;
   if (Number.isInteger(p.epoch)) return `epoch ${p.epoch} / ${p.max_epochs ?? "?"}`;
+  if (job.kind === "study" && Number.isInteger(p.steps_total)) return `${p.steps_done} / ${p.steps_total} steps`;
   if (job.kind === "record" && Number.isInteger(p.frames)) {
     const laps = p.laps ?? 0;
     return `${p.frames} frames, ${laps} lap${laps === 1 ? "" : "s"}` + (typeof p.frames_per_s === "number" ? ` (${Math.round(p.frames_per_s)} frames/s)` : "");
@@ -35,6 +36,8 @@ export function formatJobData(job) {
     const length = p.laps != null ? `${p.laps} laps` : `${p.seconds} s`;
     return `record ${length}, ${p.mode}, speed ${p.speed}, delay ${p.delay_ms} ms · ${p.track}`;
   }
+  if (job.kind === "study") return `${p.kind} study (${p.config ? "own config" : p.quick ? "quick" : "paper's config"})`;
+  if (!Array.isArray(p.session_ids)) return job.kind; // run and search jobs: the runs page shows them
   const data = p.session_ids.length ? p.session_ids.join(", ") : "";
   const tags = (p.tags || []).length ? ` tags ${p.tags.join(",")}` : "";
   return `${p.architecture}, shift ${p.label_shift_ms} ms · ${data}${tags}`;
@@ -194,7 +197,8 @@ export class JobsPanel {
     c["val-loss"].textContent = typeof p.val_loss === "number" ? p.val_loss.toFixed(4) : "–";
     c.eta.textContent = ACTIVE.has(job.status) ? formatEta(p.eta_s) : "–";
     if (job.status === "succeeded" && job.result) {
-      c.outcome.textContent = job.kind === "record" ? `session ${job.result.session_id}` : `model ${job.result.model_id}`;
+      c.outcome.textContent = job.kind === "record" ? `session ${job.result.session_id}`
+        : job.kind === "study" ? "report on the studies page" : `model ${job.result.model_id}`;
     }
     else c.outcome.textContent = job.error || "";
     row.cancel_.hidden = !ACTIVE.has(job.status);

@@ -4,7 +4,7 @@
 //
 // PageShell is that shell; the dashboard (main.js) stops cars over its viewer websocket and REST at once and
 // wires E-STOP ALL itself. RestPage adds E-STOP ALL over REST (button and space bar) for the pages without a
-// live connection (sessions, models, runs).
+// live connection (sessions, models, runs, studies).
 
 import { ApiClient, AuthError } from "./api.js";
 import { TokenPrompt, TokenStore } from "./auth.js";
@@ -17,6 +17,7 @@ export const PAGES = Object.freeze([
   { id: "sessions", href: "sessions.html", label: "Sessions" },
   { id: "models", href: "models.html", label: "Models" },
   { id: "runs", href: "runs.html", label: "Runs" },
+  { id: "studies", href: "studies.html", label: "Studies" },
 ]);
 
 /** Fill the nav with one link per page; the page named by its data-current gets aria-current="page". */

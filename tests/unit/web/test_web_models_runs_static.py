@@ -13,7 +13,13 @@ from pydantic import BaseModel
 from tests.unit.web.test_web_static import html_resource_refs, markup_test_ids, page_test_ids, read
 
 WEB = Path(__file__).resolve().parents[3] / "web"
-PAGES = {"cars": "index.html", "sessions": "sessions.html", "models": "models.html", "runs": "runs.html"}
+PAGES = {
+    "cars": "index.html",
+    "sessions": "sessions.html",
+    "models": "models.html",
+    "runs": "runs.html",
+    "studies": "studies.html",
+}
 
 
 def topbar_pages() -> list[tuple[str, str]]:
@@ -23,7 +29,7 @@ def topbar_pages() -> list[tuple[str, str]]:
 
 def test_the_nav_lists_every_page_once_and_every_page_renders_it() -> None:
     listed = topbar_pages()
-    assert [i for i, _ in listed] == list(PAGES), "topbar.js PAGES: Cars, Sessions, Models, Runs"
+    assert [i for i, _ in listed] == list(PAGES), "topbar.js PAGES: Cars, Sessions, Models, Runs, Studies"
     assert {"topbar-nav", "change-token", "estop-all"} <= markup_test_ids(read(WEB / "js" / "topbar.js"))
     assert {"token-dialog", "token-input", "token-submit"} <= markup_test_ids(read(WEB / "js" / "auth.js"))
     for page_id, href in listed:
