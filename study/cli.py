@@ -124,10 +124,16 @@ def cmd_study(args: argparse.Namespace) -> int:
     from study.run import run_study
     from study.runner import ProgressLog
 
-    log = ProgressLog(args.progress)
+    try:
+        log = ProgressLog(args.progress)
+    except OSError as exc:
+        print(f"drivelab study: --progress {args.progress}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     try:
         cfg = _config(args)
         out = Path(args.out or os.path.join(DEFAULT_DIR, args.kind + ("-quick" if args.quick else "")))
+        if out.exists() and not out.is_dir():
+            raise StudyConfigError(f"--out {out}: not a folder")
         executor = _executor(args)
     except StudyConfigError as exc:
         log.write("error", error=str(exc))
@@ -144,10 +150,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     try:
         with _signals(stop):
             result = run_study(cfg, out, executor, log=log, bars=not args.no_bars, stop=stop)
+    except StudyConfigError as exc:  # found once the steps are built (a graph the config cannot make)
+        log.write("error", error=str(exc))
+        log.close()
+        print(f"drivelab study: {exc}", file=sys.stderr)
+        return 2
     except StudyError as exc:  # StudyIncomplete too: a failed step, or stopped
         log.write("error", error=str(exc))
         log.close()
         print(f"drivelab study: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:  # Ctrl-C outside the steps' loop (building the steps or the report)
+        executor.close(cancel=True)
+        msg = "stopped before the report was written: what finished is cached; run the same command again"
+        log.write("error", error=msg)
+        log.close()
+        print(f"drivelab study: {msg}", file=sys.stderr)
         return 1
     finally:
         executor.close()

@@ -18,7 +18,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from drivelab.core.runs import DEFAULT_COMPUTE_MS
 from drivelab.core.variance import variance_sources, variance_text
@@ -153,8 +153,8 @@ class DelayStudyConfig(_Common):
     """`drivelab study delay`: label shifting against compute delay (the paper's Tables 6-7 and appendix)."""
 
     kind: Literal["delay"] = "delay"
-    lap_time_s: Positive = 8.33  # the paper's expert data: 8.33 ± 0.414 s laps
-    lap_time_sd_s: Annotated[float, Field(ge=0.0)] = 0.414
+    # The data: the simulator's expert regime (8.33 s laps, calibrated to the paper's 8.33 ± 0.414 s). Table
+    # 6's task threshold is the collected data's own flying-lap mean + 2 sd, measured, not a config value.
     train_frames: Frames = 58275  # 46,620 training + 11,655 validation frames (a random 80/20 split)
     test_frames: Frames = 46000  # "a separate test set of approximately 46,000 frames"
     val_fraction: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.2
@@ -179,6 +179,20 @@ class DelayStudyConfig(_Common):
         if len(set(v)) != len(v):
             raise ValueError("label shifts repeat")
         return sorted(v)
+
+    @field_validator("compute_ms_list")
+    @classmethod
+    def _computation_times(cls, v: list[float], info: ValidationInfo) -> list[float]:
+        # here, not only in study.delay.build_steps: the server validates a config with this module alone
+        nominal = info.data.get("compute_ms")
+        if nominal is not None and (bad := [c for c in v if c < nominal]):
+            raise ValueError(
+                f"{bad} is below the nominal compute time compute_ms = {nominal:g} ms (a computation time "
+                "is the compute plus an artificial delay of at least 0)"
+            )
+        if len({f"{c:g}" for c in v}) != len(v):  # the step keys name a computation time as {:g}
+            raise ValueError(f"computation times repeat (to 6 significant digits): {v}")
+        return v
 
     @field_validator("pipelined")
     @classmethod

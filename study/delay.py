@@ -480,6 +480,8 @@ def _f_shift50_never_worse(grid: Grid) -> Finding:
     pairs = [(grid[(50, c)], grid[(0, c)]) for c in _computes(grid) if (50, c) in grid and (0, c) in grid]
     if not pairs:
         return Finding(claim, None, "the grid has no 0 and 50 ms models at one computation time")
+    if all(a.lap_s is None and b.lap_s is None for a, b in pairs):  # ∞ against ∞ everywhere says nothing
+        return Finding(claim, None, "neither model drives a clean lap at any computation time (∞ vs ∞)")
     worse = [a for a, b in pairs if compare(a, b) > 0]
     parts = [f"{a.compute_ms:g} ms: {lap_text(a.lap_s)} vs {lap_text(b.lap_s)}" for a, b in pairs]
     head = f"worse at {len(worse)} of {len(pairs)} computation times" if worse else "never worse"
@@ -549,6 +551,8 @@ def _f_past_slower(grid: Grid) -> Finding:
     ]
     if not pairs:
         return Finding(claim, None, "the grid has no past-label model beside the unshifted one")
+    if all(a.lap_s is None and b.lap_s is None for a, b in pairs):  # ∞ against ∞ everywhere says nothing
+        return Finding(claim, None, "no past-label model nor the unshifted one drives a clean lap (∞ vs ∞)")
     slower = [compare(a, b) > 0 for a, b in pairs]
     bad = [
         f"{shift_column(a.shift_ms)} at {a.compute_ms:g} ms: {lap_text(a.lap_s)} vs {lap_text(b.lap_s)}"

@@ -17,6 +17,7 @@ import contextlib
 import fcntl
 import importlib
 import os
+import shutil
 import threading
 import time
 from collections.abc import Iterator
@@ -25,14 +26,15 @@ from pathlib import Path
 from typing import Any
 
 from study.config import StudyConfig
-from study.errors import StudyError
+from study.errors import StudyConfigError, StudyError
 from study.executors import Executor
 from study.graph import Cache, StepOutput
-from study.report import Report, write_report
+from study.report import REPORT_FILE, Report, write_report
 from study.runner import ProgressLog, RunStats, run_steps
 
 STUDY_MODULES = {"speed": "study.speed", "delay": "study.delay"}
 LOCK_FILE = "study.lock"
+REPORT_NEW = ".report-new"  # the report being written
 
 
 @dataclass
@@ -64,8 +66,12 @@ def study_module(kind: str) -> Any:
 
 @contextlib.contextmanager
 def _locked(folder: Path) -> Iterator[None]:
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / LOCK_FILE, "a+", encoding="utf-8") as f:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        f = open(folder / LOCK_FILE, "a+", encoding="utf-8")  # noqa: SIM115
+    except OSError as exc:
+        raise StudyConfigError(f"{folder}: cannot use it as a study folder: {exc.strerror or exc}") from None
+    with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -99,12 +105,18 @@ def run_study(
         outputs, stats = run_steps(
             steps, Cache(out / "cache"), executor, log=log, bars=bars, stop=stop, threads=config.threads
         )
-        report_dir = out / "report"
-        (report_dir / "plots").mkdir(parents=True, exist_ok=True)
-        report = module.build_report(config, outputs, report_dir / "plots")
+        # A fresh folder, then put in place of the last report: no table or plot of an earlier config's
+        # report stays beside this one's.
+        report_dir, fresh = out / "report", out / REPORT_NEW
+        shutil.rmtree(fresh, ignore_errors=True)
+        (fresh / "plots").mkdir(parents=True)
+        report = module.build_report(config, outputs, fresh / "plots")
         report.data.setdefault("executor", executor.describe())
         report.data.setdefault("run", {"cached_steps": stats.cached, "computed_steps": stats.computed})
         report.data.setdefault("stage_compute_s", {k: round(v, 1) for k, v in stats.per_stage_s.items()})
         stats.wall_s = time.perf_counter() - started
-        path = write_report(report, report_dir, config.model_dump(mode="json"))
+        write_report(report, fresh, config.model_dump(mode="json"))
+        shutil.rmtree(report_dir, ignore_errors=True)
+        os.replace(fresh, report_dir)
+        path = report_dir / REPORT_FILE
     return StudyRun(config, report, path, stats, outputs)

@@ -185,7 +185,15 @@ def run_steps(
                     log.write("step", key=s.key, stage=s.stage, status="failed", error=str(err))
                     continue
                 deps = {n: digests[d] for n, d in s.deps.items()}
-                out = cache.commit(s, digests[s.key], partial, result, deps)
+                try:
+                    out = cache.commit(s, digests[s.key], partial, result, deps)
+                except (TypeError, ValueError) as exc:  # a result that is not JSON: this step failed
+                    err = StepFailed(s.key, f"its result is not JSON: {exc} (log: {partial / LOG_FILE})")
+                    failed.append(err)
+                    blocked.add(s.key)
+                    stats.failed += 1
+                    log.write("step", key=s.key, stage=s.stage, status="failed", error=str(err))
+                    continue
                 outputs[s.key] = out
                 stats.computed += 1
                 wall = float(result.get("wall_s", time.perf_counter() - t0))
