@@ -28,6 +28,7 @@ from drivelab.sim.events import InfractionEvent
 from drivelab.sim.physics import CarParams, CarPhysics
 from drivelab.sim.session import DriveResult, drive_laps
 from drivelab.sim.teacher import SpeedPlan, parse_speed
+from drivelab.sim.track import Turn
 from drivelab.sim.tracks import get_track
 from drivelab.sim.variance import LabVariance
 
@@ -231,7 +232,13 @@ def turn_shift(
     cfg = _config(track, seed, car)
     plans = [parse_speed(x) if isinstance(x, str) else x for x in (slow, fast)]
     rows_slow, rows_fast = (_lap_two(cfg, plan, delay) for plan in plans)
-    turns = get_track(track).turns()
+    return shift_per_turn(rows_slow, rows_fast, get_track(track).turns())
+
+
+def shift_per_turn(rows_slow: np.ndarray, rows_fast: np.ndarray, turns: list[Turn]) -> list[TurnShift]:
+    """Per turn, the peak command towards the turn in each of two (progress m, commanded wheel deg) row sets
+    (one lap each, or a profile averaged over laps) and how many cm earlier the fast one reaches half the slow
+    one's peak: turn_shift's measure, for any two drives (the speed study applies it to collected data)."""
     out: list[TurnShift] = []
     prev_end = 0.0
     for k, turn in enumerate(turns, start=1):
