@@ -1,7 +1,7 @@
 """The import names a car-only install does not have, derived from pyproject.toml (not a list kept by hand).
 
-Everything the laptop extras (server, trainer, postgres, dev) bring, minus what the core install has, plus
-the big transitive packages of those extras that the car must not need either.
+Everything the laptop extras (server, trainer, postgres, cluster, dev) bring, minus what the core install
+has, plus the big transitive packages of those extras that the car must not need either.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 
 PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
-LAPTOP_EXTRAS = ("server", "trainer", "postgres", "dev")
+LAPTOP_EXTRAS = ("server", "trainer", "postgres", "cluster", "dev")
 # Distributions whose import name is not their normalised distribution name.
 IMPORT_NAMES = {
     "opencv-python-headless": "cv2",
