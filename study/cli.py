@@ -48,7 +48,9 @@ def add_commands(subparsers: Any) -> None:
         q.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
         q.add_argument("--threads", type=int, help="threads per step (overrides the config's; default 1)")
         q.add_argument(
-            "--ray", metavar="ADDRESS", help="run the steps as Ray tasks: a cluster address, or 'auto'"
+            "--ray",
+            metavar="ADDRESS",
+            help="run the steps as Ray tasks: 'local' (a Ray instance here), 'auto' or a cluster address",
         )
         q.add_argument("--progress", metavar="FILE", help="append JSON progress lines to FILE")
         q.add_argument("--no-bars", action="store_true", help="no progress bars on stderr")
@@ -104,7 +106,7 @@ def _config(args: argparse.Namespace) -> Any:
     return cfg
 
 
-def _executor(args: argparse.Namespace) -> Any:
+def _executor(args: argparse.Namespace, threads: int) -> Any:
     from study.errors import StudyConfigError
 
     if args.workers is not None and args.workers < 1:
@@ -112,10 +114,10 @@ def _executor(args: argparse.Namespace) -> Any:
     if args.ray:
         from study.ray_executor import RayExecutor
 
-        return RayExecutor(args.ray, workers=args.workers)
+        return RayExecutor(args.ray, workers=args.workers, threads=threads)
     from study.executors import LocalExecutor
 
-    return LocalExecutor(args.workers)
+    return LocalExecutor(args.workers, threads=threads)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -134,7 +136,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         out = Path(args.out or os.path.join(DEFAULT_DIR, args.kind + ("-quick" if args.quick else "")))
         if out.exists() and not out.is_dir():
             raise StudyConfigError(f"--out {out}: not a folder")
-        executor = _executor(args)
+        executor = _executor(args, cfg.threads)
     except StudyConfigError as exc:
         log.write("error", error=str(exc))
         log.close()

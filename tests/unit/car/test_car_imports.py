@@ -36,7 +36,7 @@ CAR_MODULES = [
     "car_agent.backends.pca9685",
     "car_agent.backends.camera",
 ]
-HEAVY = ["server", "trainer", *laptop_only_imports()]
+HEAVY = ["server", "trainer", "study", *laptop_only_imports()]
 
 
 def test_car_modules_do_not_import_heavy_packages() -> None:
@@ -145,8 +145,8 @@ def test_simulated_car_runs_on_a_car_only_install() -> None:
     assert got["driven_m"] > 5.0  # ten seconds of the teacher at `fast` (~1.1 m/s)
     assert got["laps"][:1] == [1], "the teacher did not complete a lap in 20 s of sim time"
 
-    # the command line of a car-only install: server, trainer and rrd subcommands are absent, not broken;
-    # headless runs and the search need only the simulator and the car's ONNX pilot
+    # the command line of a car-only install: server, trainer, study and rrd subcommands are absent, not
+    # broken; headless runs and the search need only the simulator and the car's ONNX pilot
     assert got["commands"] == ["car", "check", "repair", "run", "search", "sim"]
     assert got["help_code"] == 0 and got["car_help_has_backend"]
     assert got["drive_code"] == 0
