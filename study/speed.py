@@ -41,6 +41,7 @@ import numpy as np
 from study.config import HZ, SpeedRegime, SpeedStudyConfig
 from study.graph import Step, StepOutput
 from study.report import Finding, Report, Section
+from study.speed_eval import learnt
 from trainer.reports import Table
 
 SPEEDS = ("slow", "fast")
@@ -474,8 +475,9 @@ def offpolicy_table(archs: Sequence[str], results: Results) -> Table:
 
 
 def training_table(archs: Sequence[str], folds: int, results: Results) -> Table:
-    """Every model's training: epochs, validation MAE against always predicting the training mean (a model
-    that did not beat it never learnt to steer: it stopped while still at the label mean)."""
+    """Every model's training: epochs, validation MAE against always predicting the training mean, and
+    whether it learnt (`speed_eval.learnt`: below half the mean's MAE; one near 1x stopped while still
+    predicting the label mean)."""
     rows: list[dict[str, Any]] = []
     for arch in archs:
         for speed in ("slow", "fast"):
@@ -492,7 +494,7 @@ def training_table(archs: Sequence[str], folds: int, results: Results) -> Table:
                         "best epoch": m.get("best_epoch"),
                         "val MAE": m.get("val_mae"),
                         "val MAE of the mean": m.get("val_mae_mean_baseline"),
-                        "beats the mean": m.get("beats_mean_baseline"),
+                        "learnt": learnt(m),
                         "fold best epochs": r.get("fold_best_epochs"),
                         "architecture": arch,
                         "trained on": speed,
@@ -500,8 +502,8 @@ def training_table(archs: Sequence[str], folds: int, results: Results) -> Table:
                     }
                 )
     return Table(
-        "Training of every model (the all-data model trains for the median best epoch of the folds that beat "
-        "the mean)",
+        "Training of every model (learnt: validation MAE below half the training mean's; the all-data model "
+        "trains for the median best epoch of the folds that learnt)",
         [
             "model type",
             "model",
@@ -509,7 +511,7 @@ def training_table(archs: Sequence[str], folds: int, results: Results) -> Table:
             "best epoch",
             "val MAE",
             "val MAE of the mean",
-            "beats the mean",
+            "learnt",
             "fold best epochs",
         ],
         rows,
@@ -1315,7 +1317,7 @@ def build_report(cfg: SpeedStudyConfig, outputs: dict[str, StepOutput], plots_di
 
     t3 = offpolicy_table(archs, results)
     t_train = training_table(archs, cfg.folds, results)
-    stuck = [r for r in t_train.rows if r["fold"] is not None and r["beats the mean"] is False]
+    stuck = [r for r in t_train.rows if r["fold"] is not None and r["learnt"] is False]
     t4, t4_turns = onpolicy_tables(archs, results)
     t_fail = failures_table(archs, results)
 
@@ -1381,9 +1383,9 @@ def build_report(cfg: SpeedStudyConfig, outputs: dict[str, StepOutput], plots_di
                 "time blocks; multi-frame: interleaved periods, as the paper did); novel speed: each fold "
                 "model on the whole other-speed dataset after cleaning; the mean of the "
                 f"{cfg.folds} fold models (fp32), with the sd across them. Below: every model's training; "
-                "a fold model whose validation MAE is no better than always predicting the training mean "
-                "never learnt to steer, and its MAE is averaged in all the same (it is what that training "
-                "gave)."
+                "a fold model whose validation MAE is not below half that of always predicting the training "
+                "mean did not learn to steer (it stopped while still predicting the label mean); its MAE is "
+                "averaged in all the same (it is what that training gave)."
             ),
             extra=[("table3-training", t_train)],
         ),
@@ -1531,7 +1533,7 @@ def build_report(cfg: SpeedStudyConfig, outputs: dict[str, StepOutput], plots_di
     if stuck:
         size_lines.append(
             f"{len(stuck)} of {sum(1 for r in t_train.rows if r['fold'] is not None)} fold models did not "
-            "beat always predicting the mean (table3-training): "
+            "learn: validation MAE not below half of always predicting the mean (table3-training): "
             + ", ".join(f"{r['model type']} {r['model']}" for r in stuck)
         )
     summary = (

@@ -8,7 +8,7 @@ what a dependency decided, then call them); datasets are always rebuilt from the
 
 `train_all`      the on-policy model of one type: trained on all the data (split ``all``) for the median of
                  its cross-validation folds' best epochs (the folds are its dependencies ``fold0``..; only
-                 the folds that beat the mean baseline count, `all_data_epochs`).
+                 the folds that learnt count, `all_data_epochs`).
 `drive_at`       an on-policy run of the ``model`` dependency at the constant throttle the ``tune``
                  dependency found for the deployment speed; keeps the driven path (``path.npz``: time, pose,
                  steering of every frame) and each wall hit with its side of the turn (``hits.json``; the
@@ -50,13 +50,25 @@ PROFILE_BIN_M = 0.02  # the steering profile's resolution along the centreline
 # ---- the all-data model ------------------------------------------------------------------------------------
 
 
+LEARNT_BELOW = 0.5  # a model "learnt" when its validation MAE is below this fraction of the mean's
+
+
+def learnt(metrics: dict[str, Any]) -> bool | None:
+    """Whether a model's validation MAE is below LEARNT_BELOW x that of always predicting the training mean
+    (None without validation). One still at the label mean scores about 1x; trained ones here 0.05-0.2x."""
+    mae, base = metrics.get("val_mae"), metrics.get("val_mae_mean_baseline")
+    if not isinstance(mae, int | float) or not isinstance(base, int | float):
+        return None
+    return bool(mae < LEARNT_BELOW * base)
+
+
 def fold_epochs(deps: dict[str, Any]) -> list[tuple[int, bool]]:
-    """(best epoch, beat the mean baseline) of each fold dependency (fold0, fold1, ...)."""
+    """(best epoch, learnt) of each fold dependency (fold0, fold1, ...)."""
     out = []
     i = 0
     while f"fold{i}" in deps:
         m = deps[f"fold{i}"].result["metrics"]
-        out.append((int(m["best_epoch"]), bool(m.get("beats_mean_baseline"))))
+        out.append((int(m["best_epoch"]), bool(learnt(m))))
         i += 1
     if not out:
         raise ValueError("train_all needs its cross-validation folds as dependencies fold0, fold1, ...")
@@ -64,9 +76,9 @@ def fold_epochs(deps: dict[str, Any]) -> list[tuple[int, bool]]:
 
 
 def all_data_epochs(folds: list[tuple[int, bool]]) -> int:
-    """The median best epoch of the folds that learnt something (validation MAE below that of always
-    predicting the training mean), or of all folds when none did: a fold stopped early while the network
-    still sat at the label mean (its first hundred or so updates) says nothing about how long to train."""
+    """The median best epoch of the folds that learnt (`learnt`), or of all folds when none did: a fold
+    stopped early while the network still sat at the label mean (the single-frame net's first hundreds of
+    updates) says nothing about how long to train."""
     learnt = [e for e, ok in folds if ok] or [e for e, _ in folds]
     return max(1, round(statistics.median(learnt)))
 

@@ -338,22 +338,16 @@ def test_the_all_data_model_trains_as_long_as_the_folds_that_learnt() -> None:
     assert all_data_epochs([(6, False), (2, False), (3, False)]) == 3  # none learnt: all of them
     results = {
         speed.train_key("slow", "linear", k): {
-            "metrics": {
-                "best_epoch": e,
-                "epochs_run": e + 5,
-                "val_mae": v,
-                "val_mae_mean_baseline": 0.3,
-                "beats_mean_baseline": v < 0.3,
-            }
+            "metrics": {"best_epoch": e, "epochs_run": e + 5, "val_mae": v, "val_mae_mean_baseline": 0.3}
         }
-        for k, (e, v) in enumerate([(27, 0.02), (6, 0.31)])
+        for k, (e, v) in enumerate([(27, 0.02), (6, 0.29)])  # 0.29: below the mean's, but still at it
     }
     results[speed.train_key("slow", "linear", None)] = {
         "metrics": {"epochs_run": 27},
         "fold_best_epochs": [27, 6],
     }
     t = speed.training_table(["linear"], 2, results)
-    assert [r["beats the mean"] for r in t.rows] == [True, False, None]
+    assert [r["learnt"] for r in t.rows] == [True, False, None]
     assert t.rows[2]["model"] == "all data" and t.rows[2]["fold best epochs"] == [27, 6]
 
 
